@@ -1,0 +1,197 @@
+"""Encoder, actor and twin critics of SAN-TD3 (paper 4.1, 5.1), shared with the DQN ablation.
+
+The encoder turns one observation dict into the feature vector the heads read:
+[CNN(depth) | target vector (7, depth scaled to [0, 1]) | SAN(histories)]; with `use_san=False` (the
+`--algo td3` ablation) the histories are dropped and the vector is [CNN | target]. The critic loss trains
+the encoder (paper 5.1); the actor reads the same features detached, so its gradient never reaches the
+CNN or the SAN.
+
+Actions inside the networks are normalised to [-1, 1] per dimension (`ActionScaler`), so TD3's noise and
+clip constants mean the same thing for v and w; the env and the buffer see raw m/s and rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from policy.cnn import CnnKind, make_depth_cnn, normalise_depth
+from policy.san import SanConfig, SelfAttentionNetwork
+from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
+from sim.observation import HISTORY_LEN, TARGET_DEPTH, TARGET_FEATURES, ObservationSpec
+
+ACTION_DIM = 2
+OBS_KEYS = ("depth", "target", "target_history", "action_history", "history_mask")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """What the networks are built for; a checkpoint stores it so a mismatch is caught by name."""
+
+    cnn: CnnKind = "default"
+    use_san: bool = True
+    depth_hw: tuple[int, int] = (48, 80)
+    depth_max_m: float = 8.0
+    history_len: int = HISTORY_LEN
+    hidden: int = 256
+    san: SanConfig = field(default_factory=SanConfig)
+    channels_last: bool = True
+
+    @classmethod
+    def from_spec(cls, spec: ObservationSpec, **overrides: object) -> NetworkConfig:
+        """The config matching an observation spec (depth size, range, history length)."""
+        base = {
+            "depth_hw": (spec.depth_height, spec.depth_width),
+            "depth_max_m": spec.depth_max_m,
+            "history_len": spec.history_len,
+            "san": SanConfig(history_len=spec.history_len),
+        }
+        base.update(overrides)
+        return cls(**base)  # type: ignore[arg-type]
+
+
+class ActionScaler:
+    """Raw [v m/s, w rad/s] <-> normalised [-1, 1]^2 (affine per dimension)."""
+
+    def __init__(self, low: tuple[float, float] = (V_MIN_MPS, -W_MAX_RADPS), high: tuple[float, float] = (V_MAX_MPS, W_MAX_RADPS)):
+        self.low = torch.tensor(low, dtype=torch.float32)
+        self.high = torch.tensor(high, dtype=torch.float32)
+        self.half_range = (self.high - self.low) / 2.0
+        self.centre = (self.high + self.low) / 2.0
+
+    def to_raw(self, normalised: torch.Tensor) -> torch.Tensor:
+        return self.centre + normalised * self.half_range
+
+    def to_normalised(self, raw: torch.Tensor) -> torch.Tensor:
+        return (raw - self.centre) / self.half_range
+
+
+def obs_to_tensors(obs: Mapping[str, np.ndarray | torch.Tensor], device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """Observation dict (numpy or torch, one obs or a batch) -> batched tensors, zero-copy where possible.
+
+    Depth may be float metres (the env's) or uint8 (the replay buffer's quantisation): the encoder tells them
+    apart by dtype (see `policy.cnn.normalise_depth`).
+    """
+    depth = torch.as_tensor(obs["depth"], device=device)
+    single = depth.ndim == 2
+    out: dict[str, torch.Tensor] = {}
+    for key in OBS_KEYS:
+        if key not in obs:
+            continue
+        value = torch.as_tensor(obs[key], device=device)
+        if value.dtype == torch.float64:
+            value = value.float()
+        out[key] = value.unsqueeze(0) if single else value
+    return out
+
+
+class Encoder(nn.Module):
+    """Observation -> features: [CNN(depth) | target | SAN(histories)] (module docstring)."""
+
+    def __init__(self, config: NetworkConfig):
+        super().__init__()
+        self.config = config
+        self.cnn = make_depth_cnn(config.cnn, config.depth_hw)
+        self.san = SelfAttentionNetwork(config.san) if config.use_san else None
+        self.out_features = self.cnn.out_features + TARGET_FEATURES + (self.san.out_features if self.san else 0)
+        target_scale = torch.ones(TARGET_FEATURES)
+        target_scale[TARGET_DEPTH] = 1.0 / config.depth_max_m
+        self.register_buffer("target_scale", target_scale, persistent=False)
+        if config.channels_last:
+            self.cnn.to(memory_format=torch.channels_last)
+
+    def forward(
+        self, obs: Mapping[str, torch.Tensor], return_attention: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
+        """Batched obs tensors -> (B, out_features) [, SAN attention weights or None without SAN]."""
+        depth01 = normalise_depth(obs["depth"], self.config.depth_max_m).unsqueeze(1)
+        if self.config.channels_last:
+            depth01 = depth01.contiguous(memory_format=torch.channels_last)
+        parts = [self.cnn(depth01), obs["target"].float() * self.target_scale]
+        attention = None
+        if self.san is not None:
+            san_out = self.san(
+                obs["target_history"].float(),
+                obs["action_history"].float(),
+                obs["history_mask"].float(),
+                return_attention=return_attention,
+            )
+            if return_attention:
+                san_out, attention = san_out
+            parts.append(san_out)
+        features = torch.cat(parts, dim=-1)
+        if return_attention:
+            return features, attention
+        return features
+
+
+def mlp(in_features: int, hidden: int, out_features: int) -> nn.Sequential:
+    """Two hidden ReLU layers, the TD3 paper's head shape."""
+    return nn.Sequential(
+        nn.Linear(in_features, hidden), nn.ReLU(inplace=True),
+        nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
+        nn.Linear(hidden, out_features),
+    )
+
+
+class Actor(nn.Module):
+    """Features -> normalised action in [-1, 1]^2 (tanh); `ActionScaler.to_raw` gives m/s and rad/s."""
+
+    def __init__(self, in_features: int, hidden: int):
+        super().__init__()
+        self.net = mlp(in_features, hidden, ACTION_DIM)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(features))
+
+
+class TwinCritic(nn.Module):
+    """Both of TD3's Q heads in one module, evaluated in one pass.
+
+    The first layer of both heads is one Linear (same input); the later layers are batched matrix products
+    over a leading "which critic" dimension. That halves the number of small kernels per update, which
+    is what a batch of 128 on 2 CPU cores is bound by. `forward` returns (2, B).
+    """
+
+    def __init__(self, in_features: int, hidden: int, n_critics: int = 2):
+        super().__init__()
+        self.n_critics = n_critics
+        self.hidden = hidden
+        self.first = nn.Linear(in_features + ACTION_DIM, n_critics * hidden)
+        self.w2 = nn.Parameter(torch.empty(n_critics, hidden, hidden))
+        self.b2 = nn.Parameter(torch.empty(n_critics, 1, hidden))
+        self.w3 = nn.Parameter(torch.empty(n_critics, hidden, 1))
+        self.b3 = nn.Parameter(torch.empty(n_critics, 1, 1))
+        # Same init as nn.Linear: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases.
+        bound = 1.0 / math.sqrt(hidden)
+        for p in (self.w2, self.b2, self.w3, self.b3):
+            nn.init.uniform_(p, -bound, bound)
+        with torch.no_grad():  # each critic's first layer initialised like its own nn.Linear
+            for i in range(n_critics):
+                fresh = nn.Linear(in_features + ACTION_DIM, hidden)
+                self.first.weight[i * hidden : (i + 1) * hidden] = fresh.weight
+                self.first.bias[i * hidden : (i + 1) * hidden] = fresh.bias
+
+    def forward(self, features: torch.Tensor, action_normalised: torch.Tensor) -> torch.Tensor:
+        batch = features.shape[0]
+        h = F.relu(self.first(torch.cat((features, action_normalised), dim=-1)))
+        h = h.view(batch, self.n_critics, self.hidden).transpose(0, 1)  # (n, B, hidden)
+        h = F.relu(torch.baddbmm(self.b2, h, self.w2))
+        return torch.baddbmm(self.b3, h, self.w3).squeeze(-1)
+
+
+class QHead(nn.Module):
+    """Features -> one Q value per discrete action (the DQN ablation)."""
+
+    def __init__(self, in_features: int, hidden: int, n_actions: int):
+        super().__init__()
+        self.net = mlp(in_features, hidden, n_actions)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features)

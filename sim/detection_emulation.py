@@ -1,0 +1,133 @@
+"""Emulated target detection for training: what a detector would report, from geometry, with its errors.
+
+Rendering RGB and running a detector every training step would cost tens of ms; instead the cone's box is
+projected from its true pose, its visibility comes from the depth renderer's label map (how many of the
+cone's pixels are not hidden behind something), and a detector's errors are added: centre and size jitter,
+random drop-outs that grow with occlusion and distance, nothing beyond the detector's range. The target
+depth is then read from the *observed* depth image at the box with the same function the robot uses
+(`policy.detection.target_depth.target_depth_from_box`), so holes and MinZ behave exactly as on the robot.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from policy.detection.target_depth import target_depth_from_box
+from sim.d435 import D435Config
+from sim.layout import TARGET_BASE_RADIUS_M, TARGET_HEIGHT_M
+
+_RING = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+
+
+@dataclass(frozen=True)
+class DetectionEmulation:
+    """Error model of the detector (ours; set all to 0 for a perfect detector)."""
+
+    max_range_m: float = 6.0
+    min_visible_fraction: float = 0.25
+    dropout: float = 0.03
+    dropout_per_occlusion: float = 0.3
+    """Extra drop-out probability at full occlusion (scaled by the hidden fraction)."""
+    centre_jitter: float = 0.01
+    """Standard deviation of the box centre, as a fraction of the image width."""
+    size_jitter: float = 0.05
+    """Relative standard deviation of the box size."""
+
+    def perfect(self) -> DetectionEmulation:
+        return DetectionEmulation(self.max_range_m, self.min_visible_fraction, 0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass
+class EmulatedDetection:
+    """One frame's detection; `box_px` is in the depth image's pixels (x0, y0, x1, y1)."""
+
+    detected: bool
+    in_view: bool
+    visible_fraction: float
+    box_px: tuple[float, float, float, float]
+    u: float
+    v: float
+    width_fraction: float
+    height_fraction: float
+    depth_m: float | None
+
+    @staticmethod
+    def missing(in_view: bool = False, visible_fraction: float = 0.0) -> EmulatedDetection:
+        return EmulatedDetection(False, in_view, visible_fraction, (0.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, 0.0, None)
+
+
+def project_target_box(
+    target_xy: np.ndarray, cam_xyz: np.ndarray, cam_yaw: float, camera: D435Config
+) -> tuple[float, float, float, float] | None:
+    """The cone's bounding box in image pixels, clipped to the image; None when it is out of view."""
+    c, s = math.cos(cam_yaw), math.sin(cam_yaw)
+    px = np.concatenate([target_xy[0] + TARGET_BASE_RADIUS_M * np.cos(_RING), [target_xy[0]]])
+    py = np.concatenate([target_xy[1] + TARGET_BASE_RADIUS_M * np.sin(_RING), [target_xy[1]]])
+    pz = np.concatenate([np.zeros(len(_RING)), [TARGET_HEIGHT_M]])
+    dx, dy, dz = px - cam_xyz[0], py - cam_xyz[1], pz - cam_xyz[2]
+    forward = c * dx + s * dy
+    right = s * dx - c * dy
+    down = -dz
+    front = forward > 0.02
+    if not front.any():
+        return None
+    if not front.all():
+        # Part of the cone is beside/behind the camera: it fills the image edge on its side.
+        forward = np.where(front, forward, 0.02)
+    x = camera.fx * right / forward + camera.cx
+    y = camera.fy * down / forward + camera.cy
+    x0, x1 = float(x.min()), float(x.max())
+    y0, y1 = float(y.min()), float(y.max())
+    x0, x1 = max(x0, 0.0), min(x1, float(camera.width))
+    y0, y1 = max(y0, 0.0), min(y1, float(camera.height))
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return x0, y0, x1, y1
+
+
+def emulate_detection(
+    target_xy: np.ndarray,
+    cam_xyz: np.ndarray,
+    cam_yaw: float,
+    camera: D435Config,
+    visible_fraction: float,
+    observed_depth: np.ndarray,
+    model: DetectionEmulation,
+    rng: np.random.Generator,
+) -> EmulatedDetection:
+    """What the detector reports this frame, and the target depth read from the observed depth at its box."""
+    box = project_target_box(target_xy, cam_xyz, cam_yaw, camera)
+    if box is None:
+        return EmulatedDetection.missing()
+    distance = float(np.hypot(target_xy[0] - cam_xyz[0], target_xy[1] - cam_xyz[1]))
+    if distance > model.max_range_m or visible_fraction < model.min_visible_fraction:
+        return EmulatedDetection.missing(True, visible_fraction)
+    p_drop = model.dropout + model.dropout_per_occlusion * (1.0 - visible_fraction)
+    noise = rng.standard_normal(3)
+    if rng.random() < p_drop:
+        return EmulatedDetection.missing(True, visible_fraction)
+    x0, y0, x1, y1 = box
+    w, h = (x1 - x0), (y1 - y0)
+    cx = 0.5 * (x0 + x1) + noise[0] * model.centre_jitter * camera.width
+    cy = 0.5 * (y0 + y1) + noise[1] * model.centre_jitter * camera.width
+    scale = max(0.5, 1.0 + noise[2] * model.size_jitter)
+    w, h = w * scale, h * scale
+    x0, x1 = max(cx - w / 2, 0.0), min(cx + w / 2, float(camera.width))
+    y0, y1 = max(cy - h / 2, 0.0), min(cy + h / 2, float(camera.height))
+    if x1 <= x0 or y1 <= y0:
+        return EmulatedDetection.missing(True, visible_fraction)
+    depth = target_depth_from_box(observed_depth, (x0, y0, x1, y1), min_z=camera.min_z_m, max_z=camera.max_z_m)
+    return EmulatedDetection(
+        detected=True,
+        in_view=True,
+        visible_fraction=visible_fraction,
+        box_px=(x0, y0, x1, y1),
+        u=float(np.clip(2.0 * (0.5 * (x0 + x1)) / camera.width - 1.0, -1.0, 1.0)),
+        v=float(np.clip(2.0 * (0.5 * (y0 + y1)) / camera.height - 1.0, -1.0, 1.0)),
+        width_fraction=(x1 - x0) / camera.width,
+        height_fraction=(y1 - y0) / camera.height,
+        depth_m=depth,
+    )

@@ -1,0 +1,78 @@
+"""The observation the policy sees, in simulation and on the robot alike.
+
+Only what the robot has: a depth image, the detector's view of the target, and the histories the SAN
+needs. No odometry, no map. The policy service on the robot builds exactly this dict from the camera
+and the detector, so a policy trained in `sim` runs unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
+
+HISTORY_LEN = 20
+"""The SAN looks at the last 20 target positions and the last 20 actions (paper 3.3)."""
+
+# Layout of obs["target"]: the current detection.
+TARGET_VISIBLE, TARGET_U, TARGET_V, TARGET_W, TARGET_H, TARGET_DEPTH_VALID, TARGET_DEPTH = range(7)
+TARGET_FEATURES = 7
+# Layout of one row of obs["target_history"]: image-plane centre in [-1, 1] and visibility.
+HIST_U, HIST_V, HIST_VISIBLE = range(3)
+TARGET_HISTORY_FEATURES = 3
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """Sizes the networks are built for; a checkpoint stores it so a mismatch is caught by name."""
+
+    depth_height: int = 48
+    depth_width: int = 80
+    depth_max_m: float = 8.0
+    history_len: int = HISTORY_LEN
+
+
+def observation_space(spec: ObservationSpec) -> gym.spaces.Dict:
+    """Gymnasium space of the observation dict.
+
+    - depth: z-depth in metres, 0 where the camera has no data (holes, nearer than MinZ, beyond range).
+    - target: [visible, u, v, box_w, box_h, depth_valid, depth_m] with u, v in [-1, 1] (image centre 0),
+      box size as a fraction of the image, depth in metres (0 when not valid).
+    - target_history: the last `history_len` rows of [u, v, visible], oldest first.
+    - action_history: the last `history_len` actions [v m/s, w rad/s], oldest first.
+    - history_mask: 1 for history rows that happened in this episode, 0 for padding at its start.
+    """
+    n = spec.history_len
+    return gym.spaces.Dict(
+        {
+            "depth": gym.spaces.Box(0.0, spec.depth_max_m, (spec.depth_height, spec.depth_width), np.float32),
+            "target": gym.spaces.Box(
+                np.array([0, -1, -1, 0, 0, 0, 0], np.float32),
+                np.array([1, 1, 1, 1, 1, 1, spec.depth_max_m], np.float32),
+                dtype=np.float32,
+            ),
+            "target_history": gym.spaces.Box(
+                np.tile(np.array([-1, -1, 0], np.float32), (n, 1)),
+                np.ones((n, TARGET_HISTORY_FEATURES), np.float32),
+                dtype=np.float32,
+            ),
+            "action_history": gym.spaces.Box(
+                np.tile(np.array([V_MIN_MPS, -W_MAX_RADPS], np.float32), (n, 1)),
+                np.tile(np.array([V_MAX_MPS, W_MAX_RADPS], np.float32), (n, 1)),
+                dtype=np.float32,
+            ),
+            "history_mask": gym.spaces.Box(0.0, 1.0, (n,), np.float32),
+        }
+    )
+
+
+def action_space() -> gym.spaces.Box:
+    """v in [0, 0.55] m/s, w in [-1.5, 1.5] rad/s (paper 4.2)."""
+    return gym.spaces.Box(
+        np.array([V_MIN_MPS, -W_MAX_RADPS], np.float32),
+        np.array([V_MAX_MPS, W_MAX_RADPS], np.float32),
+        dtype=np.float32,
+    )
