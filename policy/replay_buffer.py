@@ -83,7 +83,8 @@ class ReplayBuffer:
         self.rng = np.random.default_rng(seed)
         shape = (self.steps_per_env, n_envs)
         # np.zeros maps pages lazily, so a large capacity costs memory only as it fills.
-        self.depth = np.zeros((*shape, spec.depth_height, spec.depth_width), np.uint8)
+        pad = self.shift_px  # frames are stored edge-padded so a random shift is just a crop (see _frames)
+        self.depth = np.zeros((*shape, spec.depth_height + 2 * pad, spec.depth_width + 2 * pad), np.uint8)
         self.target = np.zeros((*shape, TARGET_FEATURES), np.float32)
         self.newest_target_row = np.zeros((*shape, TARGET_HISTORY_FEATURES), np.float32)
         self.newest_action_row = np.zeros((*shape, ACTION_DIM), np.float32)
@@ -102,6 +103,8 @@ class ReplayBuffer:
         self.current_episode = np.full(n_envs, -1, np.int64)
         self.current_step = np.zeros(n_envs, np.int64)
         self.next_episode_id = 0
+        # (steps_per_env * n_envs, ...) views of the same memory: one flat index per sample is the fastest gather.
+        self._flat = {name: getattr(self, name).reshape(-1, *getattr(self, name).shape[2:]) for name in self._ARRAYS}
 
     _ARRAYS = (
         "depth", "target", "newest_target_row", "newest_action_row", "newest_mask", "action", "reward",
@@ -117,7 +120,10 @@ class ReplayBuffer:
 
     def _write_obs(self, env_id: int, obs: Mapping[str, np.ndarray], step: int) -> None:
         slot = int(self.pos[env_id])
-        self.depth[slot, env_id] = quantise_depth(obs["depth"], self.spec.depth_max_m)
+        frame = quantise_depth(obs["depth"], self.spec.depth_max_m)
+        if self.shift_px > 0:
+            frame = np.pad(frame, self.shift_px, mode="edge")
+        self.depth[slot, env_id] = frame
         self.target[slot, env_id] = obs["target"]
         self.newest_target_row[slot, env_id] = obs["target_history"][-1]
         self.newest_action_row[slot, env_id] = obs["action_history"][-1]
@@ -180,27 +186,24 @@ class ReplayBuffer:
 
     # ---------------------------------------------------------------- sampling
 
-    def _same_episode(self, slots: np.ndarray, envs: np.ndarray, episode: np.ndarray, step: np.ndarray) -> np.ndarray:
-        """Whether ring slots hold the given episode's given step (False once overwritten or not yet written)."""
-        return (self.episode_id[slots, envs] == episode) & (self.episode_step[slots, envs] == step)
-
     def _sample_slots(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
         """Uniform over stored steps that have a transition and whose next observation is still stored."""
         total = len(self)
         if total == 0:
             raise ValueError("the replay buffer is empty")
         bounds = np.cumsum(self.filled)
+        ids = self._flat["episode_id"]
+        steps = self._flat["episode_step"]
         slots = np.empty(batch_size, np.int64)
         envs = np.empty(batch_size, np.int64)
         todo = np.arange(batch_size)
         for _ in range(1000):
-            flat = self.rng.integers(0, total, size=todo.size)
-            env = np.searchsorted(bounds, flat, side="right")
-            slot = flat - (bounds[env] - self.filled[env])
-            nxt = (slot + 1) % self.steps_per_env
-            ok = self.has_transition[slot, env] & self._same_episode(
-                nxt, env, self.episode_id[slot, env], self.episode_step[slot, env] + 1
-            )
+            drawn = self.rng.integers(0, total, size=todo.size)
+            env = np.searchsorted(bounds, drawn, side="right")
+            slot = drawn - (bounds[env] - self.filled[env])
+            here = slot * self.n_envs + env
+            after = ((slot + 1) % self.steps_per_env) * self.n_envs + env
+            ok = self._flat["has_transition"][here] & (ids[after] == ids[here]) & (steps[after] == steps[here] + 1)
             slots[todo[ok]] = slot[ok]
             envs[todo[ok]] = env[ok]
             todo = todo[~ok]
@@ -208,72 +211,86 @@ class ReplayBuffer:
                 return slots, envs
         raise ValueError("the replay buffer holds no complete transition yet")
 
-    def _windows(self, slots: np.ndarray, envs: np.ndarray) -> dict[str, np.ndarray]:
+    def _windows(self, slots: np.ndarray, envs: np.ndarray, augment: bool) -> dict[str, np.ndarray]:
         """The observation dict of each (slot, env), histories rebuilt from the slots before it."""
         length = self.spec.history_len
         ago = np.arange(length - 1, -1, -1)  # oldest row first, the slot itself last
-        rows = (slots[:, None] - ago) % self.steps_per_env
-        cols = envs[:, None]
-        episode = self.episode_id[slots, envs][:, None]
-        step = self.episode_step[slots, envs][:, None]
-        inside = self._same_episode(rows, cols, episode, step - ago)
+        flat = slots * self.n_envs + envs
+        rows = ((slots[:, None] - ago) % self.steps_per_env) * self.n_envs + envs[:, None]
+        episode = self._flat["episode_id"][flat]
+        step = self._flat["episode_step"][flat]
+        inside = (self._flat["episode_id"][rows] == episode[:, None]) & (
+            self._flat["episode_step"][rows] == step[:, None] - ago
+        )
         return {
-            "depth": self._frames(slots, envs),
-            "target": self.target[slots, envs],
-            "target_history": self.newest_target_row[rows, cols] * inside[..., None],
-            "action_history": self.newest_action_row[rows, cols] * inside[..., None],
-            "history_mask": self.newest_mask[rows, cols] * inside,
+            "depth": self._frames(flat, augment),
+            "target": self._flat["target"][flat],
+            "target_history": self._flat["newest_target_row"][rows] * inside[..., None],
+            "action_history": self._flat["newest_action_row"][rows] * inside[..., None],
+            "history_mask": self._flat["newest_mask"][rows] * inside,
         }
 
-    def _frames(self, slots: np.ndarray, envs: np.ndarray) -> np.ndarray:
-        """uint8 depth frames, randomly shifted by up to `shift_px` pixels (edge-replicated) if enabled."""
-        frames = self.depth[slots, envs]
+    def _frames(self, flat: np.ndarray, augment: bool) -> np.ndarray:
+        """uint8 depth frames, each shifted by up to `shift_px` pixels when augmenting.
+
+        Frames are stored already edge-padded by `shift_px`, so a shift is a crop of the stored frame: one
+        gather through a sliding-window view, no per-batch padding.
+        """
         pad = self.shift_px
         if pad <= 0:
-            return frames
-        padded = np.pad(frames, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-        height, width = frames.shape[1:]
-        views = np.lib.stride_tricks.sliding_window_view(padded, (height, width), axis=(1, 2))
-        dy = self.rng.integers(0, 2 * pad + 1, size=len(frames))
-        dx = self.rng.integers(0, 2 * pad + 1, size=len(frames))
-        return views[np.arange(len(frames)), dy, dx]
+            return self._flat["depth"][flat]
+        if not augment:
+            return self._flat["depth"][flat, pad:-pad, pad:-pad]
+        views = np.lib.stride_tricks.sliding_window_view(
+            self._flat["depth"], (self.spec.depth_height, self.spec.depth_width), axis=(1, 2)
+        )
+        dy = self.rng.integers(0, 2 * pad + 1, size=len(flat))
+        dx = self.rng.integers(0, 2 * pad + 1, size=len(flat))
+        return views[flat, dy, dx]
 
-    def sample(self, batch_size: int) -> dict[str, object]:
+    def sample(self, batch_size: int, augment: bool = True) -> dict[str, object]:
         """A batch: obs, action (raw), n-step reward sum, discount to apply to the bootstrap, next_obs.
 
         Keys: "obs" and "next_obs" (observation dicts with uint8 "depth"), "action" (B, 2), "reward" (B,),
         "discount" (B,) = gamma^k or 0 after a terminal, "n_steps" (B,) = k, "terminated" (B,).
+        `augment=False` turns the random shift off (the frames come back unshifted).
         """
         slots, envs = self._sample_slots(batch_size)
-        episode = self.episode_id[slots, envs]
-        step = self.episode_step[slots, envs]
+        flat_ids = self._flat["episode_id"]
+        flat_steps = self._flat["episode_step"]
+        episode = flat_ids[slots * self.n_envs + envs]
+        step = flat_steps[slots * self.n_envs + envs]
         reward = np.zeros(batch_size, np.float32)
         n_steps = np.zeros(batch_size, np.int64)
         alive = np.ones(batch_size, bool)
         terminal = np.zeros(batch_size, bool)
         for j in range(self.n_step):
-            here = (slots + j) % self.steps_per_env
-            after = (slots + j + 1) % self.steps_per_env
+            here = ((slots + j) % self.steps_per_env) * self.n_envs + envs
+            after = ((slots + j + 1) % self.steps_per_env) * self.n_envs + envs
             take = (
                 alive
-                & self.has_transition[here, envs]
-                & self._same_episode(here, envs, episode, step + j)
-                & self._same_episode(after, envs, episode, step + j + 1)
+                & self._flat["has_transition"][here]
+                & (flat_ids[here] == episode)
+                & (flat_steps[here] == step + j)
+                & (flat_ids[after] == episode)
+                & (flat_steps[after] == step + j + 1)
             )
-            reward += np.where(take, np.float32(self.gamma**j) * self.reward[here, envs], np.float32(0.0))
+            terminated_here = self._flat["terminated"][here]
+            reward += np.where(take, np.float32(self.gamma**j) * self._flat["reward"][here], np.float32(0.0))
             n_steps += take
-            terminal |= take & self.terminated[here, envs]
-            alive = take & ~self.terminated[here, envs] & ~self.truncated[here, envs]
+            terminal |= take & terminated_here
+            alive = take & ~terminated_here & ~self._flat["truncated"][here]
         discount = np.where(terminal, 0.0, self.gamma**n_steps).astype(np.float32)
         next_slots = (slots + n_steps) % self.steps_per_env
+        both = self._windows(np.concatenate((slots, next_slots)), np.concatenate((envs, envs)), augment)
         return {
-            "obs": self._windows(slots, envs),
-            "action": self.action[slots, envs],
+            "obs": {key: value[:batch_size] for key, value in both.items()},
+            "action": self._flat["action"][slots * self.n_envs + envs],
             "reward": reward,
             "discount": discount,
             "n_steps": n_steps,
             "terminated": terminal,
-            "next_obs": self._windows(next_slots, envs),
+            "next_obs": {key: value[batch_size:] for key, value in both.items()},
         }
 
     # ---------------------------------------------------------------- persistence

@@ -3,17 +3,21 @@
 Each of the last 20 steps is one token of 5 numbers: the target's image-plane centre u, v and its
 visibility (from `target_history`) and the action v, w taken (from `action_history`, scaled to [-1, 1]).
 Tokens are embedded, given a sinusoidal position code ("how many steps ago"), and a learned summary token
-is prepended. One pre-norm transformer block (multi-head self-attention + MLP) runs over the 21 tokens and
-the summary token's output, projected to 128, is the SAN feature the paper feeds to TD3.
+is prepended. One pre-norm transformer block (multi-head self-attention over all 21 tokens + MLP) lets
+every step attend to every other; the block's outputs are mean-pooled over the valid tokens (the summary
+token included) and projected to the paper's 128 features. Mean pooling (rather than reading the summary
+token alone) is what makes the history tokens' attention to each other count: with one block, a
+summary-token readout would only ever use the summary token's own attention row.
 
 Padding: `history_mask` is 0 for rows before the episode began. Those rows are masked as keys, so no token
-attends to them (their weight is exactly 0). The summary token itself is never masked, so at the first step
-of an episode, when every history row is padding, each softmax still has one valid key and the output is
-finite (the summary token attends only to itself).
+attends to them (their weight is exactly 0), their content is zeroed, and the pool skips them. The summary
+token is never masked, so at the first step of an episode, when every history row is padding, each softmax
+still has one valid key and the output is finite.
 
 `forward(..., return_attention=True)` also returns the attention weights, (B, heads, 21, 21) with the
-summary token at index 0; `summary_attention(weights)` picks the row the dashboard draws: how much the
-summary token looked at each of the 20 history steps, averaged over heads.
+summary token at index 0 (computed explicitly; without the flag the fused `scaled_dot_product_attention`
+runs instead, same numbers). `attention_to_history(weights, mask)` reduces them to what the dashboard
+draws: the share of attention each of the 20 history rows receives, averaged over heads and valid queries.
 """
 
 from __future__ import annotations
@@ -35,10 +39,14 @@ TOKEN_FEATURES = TARGET_HISTORY_FEATURES + 2
 
 @dataclass(frozen=True)
 class SanConfig:
-    """SAN sizes (ours, except the 20 steps and the 128 outputs, which are the paper's)."""
+    """SAN sizes (ours, except the 20 steps and the 128 outputs, which are the paper's).
+
+    32 dimensions carry 5 numbers per token comfortably and keep the SAN's share of a TD3 update on
+    2 CPU cores small (64 doubled the update's cost for no reason we could measure).
+    """
 
     history_len: int = HISTORY_LEN
-    model_dim: int = 64
+    model_dim: int = 32
     heads: int = 4
     out_features: int = SAN_OUT_FEATURES
 
@@ -94,27 +102,37 @@ class SelfAttentionNetwork(nn.Module):
         batch, length, _ = target_history.shape
         heads = self.config.heads
         dim = self.config.model_dim
+        valid = history_mask > 0.5
+        token_valid = torch.cat((valid.new_ones(batch, 1), valid), dim=1)  # the summary token is always valid
         tokens = torch.cat((target_history, normalise_actions(action_history)), dim=-1)
         # Zero the padded rows' content too, so whatever the env pads with never leaks in as a value.
-        valid = history_mask > 0.5
         tokens = self.embed(tokens * valid[..., None])
         x = torch.cat((self.summary_token.expand(batch, 1, dim), tokens), dim=1) + self.positions[: length + 1]
 
         q, k, v = self.qkv(self.norm_attention(x)).view(batch, length + 1, 3, heads, dim // heads).unbind(2)
         q, k, v = (t.transpose(1, 2) for t in (q, k, v))  # (B, heads, T+1, head_dim)
-        key_valid = torch.cat((valid.new_ones(batch, 1), valid), dim=1)  # the summary key is always valid
-        scores = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(dim // heads))
-        scores = scores.masked_fill(~key_valid[:, None, None, :], float("-inf"))
-        weights = F.softmax(scores, dim=-1)
-        attended = (weights @ v).transpose(1, 2).reshape(batch, length + 1, dim)
-        x = x + self.attention_out(attended)
+        key_mask = token_valid[:, None, None, :]
+        weights = None
+        if return_attention:
+            scores = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(dim // heads))
+            weights = F.softmax(scores.masked_fill(~key_mask, float("-inf")), dim=-1)
+            attended = weights @ v
+        else:
+            attended = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)
+        x = x + self.attention_out(attended.transpose(1, 2).reshape(batch, length + 1, dim))
         x = x + self.mlp(self.norm_mlp(x))
-        features = self.out(self.norm_out(x[:, 0]))
+        pool = token_valid.to(x.dtype)[..., None]
+        pooled = (x * pool).sum(dim=1) / pool.sum(dim=1)
+        features = self.out(self.norm_out(pooled))
         if return_attention:
             return features, weights
         return features
 
 
-def summary_attention(weights: torch.Tensor) -> torch.Tensor:
-    """(B, heads, T+1, T+1) weights -> (B, T): the summary token's attention on each history row, head mean."""
-    return weights[:, :, 0, 1:].mean(dim=1)
+def attention_to_history(weights: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
+    """(B, heads, T+1, T+1) weights -> (B, T): attention each history row receives, mean over heads and the
+    valid queries (the summary token included). Padded rows get 0; the rest of each query's unit of
+    attention went to the summary token."""
+    query_valid = torch.cat((history_mask.new_ones(history_mask.shape[0], 1), (history_mask > 0.5).to(weights.dtype)), 1)
+    per_query = weights.mean(dim=1)[:, :, 1:]  # (B, T+1 queries, T keys)
+    return (per_query * query_valid[..., None]).sum(dim=1) / query_valid.sum(dim=1, keepdim=True)

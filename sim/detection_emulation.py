@@ -4,19 +4,21 @@ Rendering RGB and running a detector every training step would cost tens of ms; 
 projected from its true pose, its visibility comes from the depth renderer's label map (how many of the
 cone's pixels are not hidden behind something), and a detector's errors are added: centre and size jitter,
 random drop-outs that grow with occlusion and distance, nothing beyond the detector's range. The target
-depth is then read from the *observed* depth image at the box with the same function the robot uses
-(`policy.detection.target_depth.target_depth_from_box`), so holes and MinZ behave exactly as on the robot.
+depth is then read as the robot reads it: the box's centre region at the D435's full depth resolution (a
+few rays, not a whole frame), through the D435 error model, then `target_depth_from_box`, the function the
+robot uses, so holes, noise and MinZ behave as on the robot.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from policy.detection.target_depth import target_depth_from_box
-from sim.d435 import D435Config
+from sim.d435 import D435Config, apply_depth_model
 from sim.layout import TARGET_BASE_RADIUS_M, TARGET_HEIGHT_M
 
 _RING = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
@@ -94,11 +96,11 @@ def emulate_detection(
     cam_yaw: float,
     camera: D435Config,
     visible_fraction: float,
-    observed_depth: np.ndarray,
+    read_depth: Callable[[tuple[float, float, float, float]], float | None],
     model: DetectionEmulation,
     rng: np.random.Generator,
 ) -> EmulatedDetection:
-    """What the detector reports this frame, and the target depth read from the observed depth at its box."""
+    """What the detector reports this frame; `read_depth(box_px)` gives the target depth at the box."""
     box = project_target_box(target_xy, cam_xyz, cam_yaw, camera)
     if box is None:
         return EmulatedDetection.missing()
@@ -119,7 +121,7 @@ def emulate_detection(
     y0, y1 = max(cy - h / 2, 0.0), min(cy + h / 2, float(camera.height))
     if x1 <= x0 or y1 <= y0:
         return EmulatedDetection.missing(True, visible_fraction)
-    depth = target_depth_from_box(observed_depth, (x0, y0, x1, y1), min_z=camera.min_z_m, max_z=camera.max_z_m)
+    depth = read_depth((x0, y0, x1, y1))
     return EmulatedDetection(
         detected=True,
         in_view=True,
@@ -131,3 +133,38 @@ def emulate_detection(
         height_fraction=(y1 - y0) / camera.height,
         depth_m=depth,
     )
+
+
+FULL_RESOLUTION = D435Config(width=848, height=480)
+"""The D435 depth stream the robot reads the target depth from (aligned to colour)."""
+
+
+def full_resolution_target_depth(
+    box_px: tuple[float, float, float, float],
+    camera: D435Config,
+    depth_rays: Callable[[np.ndarray, np.ndarray, float], np.ndarray],
+    rng: np.random.Generator,
+    centre_fraction: float = 0.3,
+    max_samples: int = 7,
+) -> float | None:
+    """Target depth from the full-resolution pixels of the box's centre region (subsampled to at most 7x7).
+
+    `box_px` is in `camera`'s pixels; `depth_rays(u, v, max_range)` casts the rays (normalised image
+    coordinates) and returns clean z-depth.
+    """
+    full = FULL_RESOLUTION
+    scale = full.width / camera.width
+    x0, y0, x1, y1 = (c * scale for c in box_px)
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    half_w = max(0.5, 0.5 * centre_fraction * (x1 - x0))
+    half_h = max(0.5, 0.5 * centre_fraction * (y1 - y0))
+    cols = np.arange(max(int(cx - half_w), 0), min(int(np.ceil(cx + half_w)), full.width))
+    rows = np.arange(max(int(cy - half_h), 0), min(int(np.ceil(cy + half_h)), full.height))
+    if cols.size == 0 or rows.size == 0:
+        return None
+    cols = cols[np.linspace(0, cols.size - 1, min(cols.size, max_samples)).astype(int)]
+    rows = rows[np.linspace(0, rows.size - 1, min(rows.size, max_samples)).astype(int)]
+    u = (cols + 0.5 - full.cx) / full.fx
+    v = (rows + 0.5 - full.cy) / full.fy
+    patch = apply_depth_model(depth_rays(u, v, camera.max_z_m * 2.0), camera, rng)
+    return target_depth_from_box(patch, (0, 0, patch.shape[1], patch.shape[0]), camera.min_z_m, camera.max_z_m, 1.0)

@@ -18,7 +18,12 @@ import numpy as np
 from robot.platform import CONTROL_PERIOD_S, FOOTPRINT_RADIUS_M, V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
 from safety.rules import DEFAULT_LIMITS, EpisodeLimits, Outcome, episode_outcome
 from sim.d435 import D435Config, apply_depth_model
-from sim.detection_emulation import DetectionEmulation, EmulatedDetection, emulate_detection
+from sim.detection_emulation import (
+    DetectionEmulation,
+    EmulatedDetection,
+    emulate_detection,
+    full_resolution_target_depth,
+)
 from sim.layout import TARGET_BASE_RADIUS_M, sample_layout
 from sim.motion import ObstacleMotion
 from sim.observation import (
@@ -196,9 +201,12 @@ class CrowdNavEnv(gym.Env):
         clean, label, visible_fraction = self.world.depth_frame(self.camera, self.depth_backend)
         depth = apply_depth_model(clean, self.camera, self.np_random)
         cam_xyz, cam_yaw = self.world.camera_pose()
+        def read_depth(box_px):
+            return full_resolution_target_depth(box_px, self.camera, self.world.depth_rays, self.np_random)
+
         detection = emulate_detection(
-            self.world.target_xy, cam_xyz, cam_yaw, self.camera, visible_fraction, depth, self.detection_model,
-            self.np_random,
+            self.world.target_xy, cam_xyz, cam_yaw, self.camera, visible_fraction, read_depth,
+            self.detection_model, self.np_random,
         )
         return detection, depth, label
 

@@ -331,3 +331,68 @@ def _paint_cone(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, u, v, dx, dy, dd, m
     if index is not None:
         index[row0:row1, col0:col1][nearest] = -1
     return int(np.count_nonzero(nearest)), int(np.count_nonzero(on_cone))
+
+
+# --- Reference: the same scene in MuJoCo, rendered by mj_multiRay -------------------------------------------
+
+
+def prism_scene_mjcf(scene: PrismScene, cone_facets: int = 64) -> tuple[str, np.ndarray]:
+    """MJCF of the scene (the cone as a mesh with cone_facets side facets) and the label of each geom id."""
+    geoms, labels = [], []
+    if scene.floor_label is not None:
+        geoms.append('<geom type="plane" size="0 0 1"/>')
+        labels.append(scene.floor_label)
+    for (x, y), r, h, lab in zip(scene.cyl_xy, scene.cyl_radius, scene.cyl_height, scene.cyl_label, strict=True):
+        geoms.append(f'<geom type="cylinder" size="{_num(r)} {_num(h / 2)}" pos="{_num(x)} {_num(y)} {_num(h / 2)}"/>')
+        labels.append(lab)
+    for lo, hi, h, lab in zip(scene.box_min, scene.box_max, scene.box_height, scene.box_label, strict=True):
+        centre, half = (lo + hi) / 2, (hi - lo) / 2
+        geoms.append(
+            f'<geom type="box" size="{_num(half[0])} {_num(half[1])} {_num(h / 2)}" '
+            f'pos="{_num(centre[0])} {_num(centre[1])} {_num(h / 2)}"/>'
+        )
+        labels.append(lab)
+    asset = ""
+    if scene.cone is not None:
+        cone = scene.cone
+        angles = 2 * np.pi * np.arange(cone_facets) / cone_facets
+        ring = [(cone.radius * math.cos(a), cone.radius * math.sin(a), 0.0) for a in angles]
+        vertices = " ".join(f"{_num(x)} {_num(y)} {_num(z)}" for x, y, z in [(0.0, 0.0, cone.height), *ring])
+        asset = f'<asset><mesh name="target_cone" vertex="{vertices}"/></asset>'
+        # The compiler re-centres mesh vertices on the mesh's centre of mass and moves the geom to match, so
+        # the mesh ends up where its vertices say, relative to the geom's position.
+        geoms.append(f'<geom type="mesh" mesh="target_cone" pos="{_num(cone.base_xy[0])} {_num(cone.base_xy[1])} 0"/>')
+        labels.append(cone.label)
+    xml = f"<mujoco>{asset}<worldbody>{''.join(geoms)}</worldbody></mujoco>"
+    return xml, np.asarray(labels, np.int8)
+
+
+def _num(x) -> str:
+    return f"{float(x):.17g}"
+
+
+def camera_ray_directions(cam_yaw: float, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(H*W, 3) world directions of the unnormalised pixel rays, row-major, as mj_multiRay wants them."""
+    cos_yaw, sin_yaw = math.cos(cam_yaw), math.sin(cam_yaw)
+    vec = np.empty((len(v), len(u), 3))
+    vec[..., 0] = cos_yaw + sin_yaw * u
+    vec[..., 1] = sin_yaw - cos_yaw * u
+    vec[..., 2] = -v[:, None]
+    return vec.reshape(-1, 3)
+
+
+def render_depth_mujoco(model, data, geom_label: np.ndarray, cam_xyz, cam_yaw: float, u, v, max_range: float):
+    """Reference depth (H, W) float64 (inf = nothing within max_range) and labels, by one mj_multiRay call."""
+    import mujoco
+
+    vec = camera_ray_directions(cam_yaw, u, v)
+    n = len(vec)
+    geom_id = np.zeros(n, np.int32)
+    dist = np.zeros(n)
+    mujoco.mj_multiRay(
+        model, data, np.asarray(cam_xyz, np.float64), vec.ravel(), None, 1, -1, geom_id, dist, None, n, 1e9
+    )
+    miss = (geom_id < 0) | (dist > max_range)
+    depth = np.where(miss, np.inf, dist).reshape(len(v), len(u))
+    label = np.where(miss, 0, geom_label[np.maximum(geom_id, 0)]).astype(np.int8).reshape(len(v), len(u))
+    return depth, label

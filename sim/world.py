@@ -119,6 +119,7 @@ def build_mjcf(scenario: Scenario, max_obstacles: int, rgb: D435Config | None = 
   <visual><global offwidth="1280" offheight="960"/><quality shadowsize="1024"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
   <asset>
+    <texture type="skybox" builtin="gradient" rgb1="0.75 0.8 0.88" rgb2="0.95 0.95 0.95" width="32" height="32"/>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.55 0.55" rgb2="0.5 0.5 0.5" width="64" height="64"/>
     <material name="floor" texture="grid" texrepeat="{hx * 2} {hy * 2}" reflectance="0"/>
     <material name="wall" rgba="0.85 0.85 0.82 1"/>
@@ -316,8 +317,10 @@ class World:
         return max(reading, ULTRASONIC_MIN_M)
 
     def _pixel_rays(self, camera: D435Config) -> tuple[np.ndarray, np.ndarray]:
+        return self._rays(*camera.ray_grid())
+
+    def _rays(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cam, yaw = self.camera_pose()
-        u, v = camera.ray_grid()
         uu, vv = np.meshgrid(u, v)
         c, s = math.cos(yaw), math.sin(yaw)
         # camera z (forward) = (c, s, 0); camera x (right) = (s, -c, 0); camera y (down) = (0, 0, -1)
@@ -345,6 +348,22 @@ class World:
         label = np.where(hit, self.geom_label[np.maximum(geomid, 0)], LABEL_NONE).astype(np.int8)
         return depth, label.reshape(camera.height, camera.width)
 
+    def depth_rays(self, u: np.ndarray, v: np.ndarray, max_range_m: float) -> np.ndarray:
+        """Clean z-depth (inf = no hit) for the pixel grid u (W,) x v (H,) in normalised image coordinates.
+
+        Used to read the target's depth at the D435's full resolution inside the detected box, as the
+        robot does, without rendering the whole full-resolution frame.
+        """
+        cam, dirs = self._rays(u, v)
+        n = len(dirs)
+        geomid = np.zeros(n, np.int32)
+        dist = np.zeros(n)
+        group = np.array([1, 1, 1, 1, 0, 0], np.uint8)
+        mujoco.mj_multiRay(
+            self.model, self.data, cam, dirs.ravel(), group, 1, self.robot_body, geomid, dist, None, n, max_range_m
+        )
+        return np.where(geomid >= 0, dist, np.inf).reshape(len(v), len(u))
+
     def depth_frame(self, camera: D435Config, backend: str = "mujoco") -> tuple[np.ndarray, np.ndarray, float]:
         """Clean z-depth (inf = no hit), label map, and the fraction of the target's pixels not occluded."""
         if backend == "prism":
@@ -366,16 +385,19 @@ class World:
         if key not in self._renderer:
             self._renderer[key] = mujoco.Renderer(self.model, height, width)
         renderer = self._renderer[key]
+        option = mujoco.MjvOption()
+        option.geomgroup[:] = 1
         if camera == "d435":
+            option.geomgroup[4] = 0  # the robot's own body is not in its camera's view
             cam = mujoco.MjvCamera()
             cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
             cam.fixedcamid = self.model.camera("d435").id
             # The model's fovy was built for 640x480; set it for this aspect ratio (HFOV stays 69.4 deg).
             fovy = D435Config(width=width, height=height).vfov_deg
             self.model.cam_fovy[cam.fixedcamid] = fovy
-            renderer.update_scene(self.data, camera=cam)
+            renderer.update_scene(self.data, camera=cam, scene_option=option)
         else:
-            renderer.update_scene(self.data, camera=camera)
+            renderer.update_scene(self.data, camera=camera, scene_option=option)
         return renderer.render().copy()
 
     def close(self) -> None:

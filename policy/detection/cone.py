@@ -31,6 +31,10 @@ class ConeDetectorConfig:
 
     hue_min: int = 4
     hue_max: int = 22
+    hue_max_overexposed: int = 27
+    """Hysteresis: an overexposed side of the cone clips towards yellow, so a blob may extend up to this hue as
+    long as `min_core_fraction` of it is inside [hue_min, hue_max]; a yellow object has no such core."""
+    min_core_fraction: float = 0.3
     sat_min: int = 130
     val_min: int = 40
     blur_ksize: int = 3
@@ -51,8 +55,10 @@ class ConeDetectorConfig:
     min_aspect: float = 0.6
     max_aspect: float = 4.0
     """Box height over width."""
-    max_flank_residual: float = 0.08
-    """RMS deviation of the hull's row widths from a straight line, over the widest row: straight flanks."""
+    max_bulge: float = 0.08
+    """Straight flanks: how far the hull's width at mid-height exceeds the mean of its widths at 10 % and 90 %
+    height, over the latter. A cone ~0, a ball with its lower half hidden (a dome) ~0.15. A pixel-quantisation
+    allowance of 1.5 px is added, so tiny blobs are not rejected for rounding."""
     min_score: float = 0.0
     max_candidates: int = 24
     """Only the largest colour blobs get the shape checks, which bounds the time on cluttered frames."""
@@ -69,7 +75,7 @@ class ShapeReport:
     fill: float
     solidity: float
     aspect: float
-    flank_residual: float
+    bulge: float
     score: float
     accepted: bool
 
@@ -81,18 +87,20 @@ class ConeDetector:
         self.config = config or ConeDetectorConfig()
         c = self.config
         self._lower = np.array([c.hue_min, c.sat_min, c.val_min], np.uint8)
-        self._upper = np.array([c.hue_max, 255, 255], np.uint8)
+        self._upper_core = np.array([c.hue_max, 255, 255], np.uint8)
+        self._upper_loose = np.array([max(c.hue_max, c.hue_max_overexposed), 255, 255], np.uint8)
         self._kernel = np.ones((3, 3), np.uint8)
 
-    def colour_mask(self, rgb: np.ndarray) -> np.ndarray:
-        """Binary mask (uint8 0/255) of cone-coloured pixels after a light clean-up."""
+    def colour_masks(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(loose, core) masks (uint8 0/255): cone-ish colour including overexposed orange, and strict orange."""
         c = self.config
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"expected an H x W x 3 uint8 RGB image, got shape {rgb.shape} dtype {rgb.dtype}")
         src = cv2.blur(rgb, (c.blur_ksize, c.blur_ksize)) if c.blur_ksize > 1 else rgb
         hsv = cv2.cvtColor(src, cv2.COLOR_RGB2HSV)
-        mask = cv2.inRange(hsv, self._lower, self._upper)
-        return cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
+        loose = cv2.morphologyEx(cv2.inRange(hsv, self._lower, self._upper_loose), cv2.MORPH_OPEN, self._kernel)
+        core = cv2.inRange(hsv, self._lower, self._upper_core)
+        return loose, core
 
     def detect(self, rgb: np.ndarray) -> list[Detection]:
         height, width = rgb.shape[:2]
@@ -106,85 +114,95 @@ class ConeDetector:
     def detect_boxes(self, rgb: np.ndarray) -> list[tuple[tuple[float, float, float, float], float]]:
         """(box_xyxy, score) pairs, best first."""
         c = self.config
-        mask = self.colour_mask(rgb)
-        n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        if n_labels <= 1:
-            return []
-        areas = stats[1:, cv2.CC_STAT_AREA]
-        parts = np.flatnonzero(areas >= c.min_part_area_px) + 1
-        if parts.size == 0:
-            return []
-        parts = parts[np.argsort(-stats[parts, cv2.CC_STAT_AREA], kind="stable")][: c.max_candidates]
-        boxes = {int(i): _stat_box(stats[i]) for i in parts}
+        found = [(box, r.score) for box, r in self.candidates(rgb) if r.accepted and r.score >= c.min_score]
+        found.sort(key=lambda f: -f[1])
+        return found[: c.max_detections]
+
+    def candidates(self, rgb: np.ndarray) -> list[tuple[tuple[float, float, float, float], ShapeReport]]:
+        """Every colour blob (or stack of band pieces) that got the shape checks, with its measurements.
+
+        For tuning on real or rendered frames: it shows which check a missed cone failed.
+        """
+        c = self.config
+        loose, core = self.colour_masks(rgb)
+        # Contours rather than connected-component labelling: 10x cheaper on a full frame, and a filled
+        # external contour also closes specular holes inside the cone.
+        contours, _ = cv2.findContours(loose, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        rects = [cv2.boundingRect(cnt) for cnt in contours]
+        biggest = sorted(
+            (i for i, r in enumerate(rects) if r[2] * r[3] >= c.min_part_area_px), key=lambda i: -rects[i][2] * rects[i][3]
+        )[: c.max_candidates]
+        pieces = [_piece(contours[i], rects[i], core) for i in biggest]
+        pieces = [p for p in pieces if p.area >= c.min_part_area_px and p.core_fraction >= c.min_core_fraction]
+        pieces.sort(key=lambda p: -p.area)
         used: set[int] = set()
-        results: list[tuple[tuple[float, float, float, float], float]] = []
-        for base in boxes:
+        out: list[tuple[tuple[float, float, float, float], ShapeReport]] = []
+        for base in range(len(pieces)):
             if base in used:
                 continue
-            group = self._stack_above(base, boxes, used)
-            report, box = self._judge(labels, stats, group)
+            group = self._stack_above(base, pieces, used)
+            box, report = self._judge([pieces[i] for i in group])
             if not report.accepted and len(group) > 1:
                 group = [base]
-                report, box = self._judge(labels, stats, group)
-            if report.accepted and report.score >= c.min_score:
+                box, report = self._judge([pieces[base]])
+            if report.accepted:
                 used.update(group)
-                results.append((box, report.score))
-        results.sort(key=lambda r: -r[1])
-        return results[: c.max_detections]
+            out.append((box, report))
+        return out
 
-    def _stack_above(self, base: int, boxes: dict[int, tuple[int, int, int, int]], used: set[int]) -> list[int]:
-        """The base piece plus the pieces stacked on it (a cone cut by white bands), bottom to top."""
+    def _stack_above(self, base: int, pieces: list[_Piece], used: set[int]) -> list[int]:
+        """The base piece plus the pieces stacked on it (a cone cut by white bands), bottom to top.
+
+        A piece joins when it sits just above the current top, on the same axis, is widest at its own bottom
+        (a cone section, not a ball) and continues the flanks: its bottom is about as wide as the top below it.
+        """
         group = [base]
-        top = base
+        top = pieces[base]
         while True:
-            tx0, ty0, tx1, ty1 = boxes[top]
-            best, best_gap = -1, None
-            for other, (ox0, oy0, ox1, oy1) in boxes.items():
+            best, best_gap = -1, 0
+            for other, piece in enumerate(pieces):
                 if other in used or other in group:
                     continue
-                gap = ty0 - oy1
-                if gap < -1:
+                gap = top.y0 - piece.y1
+                if gap < -1 or gap > self.config.max_band_gap * ((top.y1 - top.y0) + (piece.y1 - piece.y0)):
                     continue
-                bx0, _, bx1, by1 = boxes[base]
-                height = by1 - oy0
-                centre = 0.5 * (ox0 + ox1)
-                narrower = (ox1 - ox0) <= 1.15 * (tx1 - tx0) + 2
-                if gap <= self.config.max_band_gap * height and tx0 <= centre <= tx1 and narrower:
-                    if best_gap is None or gap < best_gap:
-                        best, best_gap = other, gap
+                if abs(piece.cx - top.cx) > 0.2 * (top.x1 - top.x0) + 2:
+                    continue
+                if piece.bottom_width < 0.8 * (piece.x1 - piece.x0):
+                    continue
+                if not 0.5 * top.top_width - 2 <= piece.bottom_width <= 1.1 * top.top_width + 2:
+                    continue
+                if best < 0 or gap < best_gap:
+                    best, best_gap = other, gap
             if best < 0:
                 return group
             group.append(best)
-            top = best
+            top = pieces[best]
 
-    def _judge(
-        self, labels: np.ndarray, stats: np.ndarray, group: list[int]
-    ) -> tuple[ShapeReport, tuple[float, float, float, float]]:
+    def _judge(self, group: list[_Piece]) -> tuple[tuple[float, float, float, float], ShapeReport]:
         c = self.config
-        x0 = int(min(stats[i, cv2.CC_STAT_LEFT] for i in group))
-        y0 = int(min(stats[i, cv2.CC_STAT_TOP] for i in group))
-        x1 = int(max(stats[i, cv2.CC_STAT_LEFT] + stats[i, cv2.CC_STAT_WIDTH] for i in group))
-        y1 = int(max(stats[i, cv2.CC_STAT_TOP] + stats[i, cv2.CC_STAT_HEIGHT] for i in group))
+        x0 = min(p.x0 for p in group)
+        y0 = min(p.y0 for p in group)
+        x1 = max(p.x1 for p in group)
+        y1 = max(p.y1 for p in group)
         box = (float(x0), float(y0), float(x1), float(y1))
-        mask_area = int(sum(stats[i, cv2.CC_STAT_AREA] for i in group))
-        w, h = x1 - x0, y1 - y0
-        if mask_area < c.min_area_px or h < c.min_height_px:
-            return _REJECT, box
-        roi = labels[y0:y1, x0:x1]
-        piece = (roi == group[0]) if len(group) == 1 else np.isin(roi, group)
-        report = measure_shape(piece.view(np.uint8), mask_area, c)
-        return report, box
+        mask_area = sum(p.area for p in group)
+        if mask_area < c.min_area_px or y1 - y0 < c.min_height_px:
+            return box, _REJECT
+        points = group[0].contour if len(group) == 1 else np.concatenate([p.contour for p in group])
+        hull = cv2.convexHull(points) - np.array([x0, y0], np.int32)
+        return box, measure_shape(hull, x1 - x0, y1 - y0, mask_area, c)
 
 
-_REJECT = ShapeReport(0.0, 0.0, 0.0, 0.0, 1.0, 0.0, False)
+_REJECT = ShapeReport(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
 
 
-def measure_shape(piece: np.ndarray, mask_area: int, config: ConeDetectorConfig) -> ShapeReport:
-    """Shape checks on a tight binary mask (uint8, nonzero = object) of one candidate."""
+def measure_shape(
+    hull: np.ndarray, width: int, height: int, mask_area: int, config: ConeDetectorConfig
+) -> ShapeReport:
+    """Shape checks on a candidate's convex hull (points relative to its box of `width` x `height`)."""
     c = config
-    h, w = piece.shape
-    contours, _ = cv2.findContours(piece, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    hull = cv2.convexHull(np.concatenate(contours))
+    h, w = height, width
     filled = np.zeros((h, w), np.uint8)
     cv2.fillConvexPoly(filled, hull, 1)
     widths = np.count_nonzero(filled, axis=1).astype(np.float64)
@@ -196,21 +214,21 @@ def measure_shape(piece: np.ndarray, mask_area: int, config: ConeDetectorConfig)
     fill = hull_area / (w * h)
     solidity = mask_area / hull_area if hull_area > 0 else 0.0
     aspect = h / w
-    rows = np.arange(h, dtype=np.float64)
-    slope, intercept = np.polyfit(rows, widths, 1) if h >= 3 else (0.0, widths.mean())
-    residual = float(np.sqrt(np.mean((widths - (slope * rows + intercept)) ** 2)) / max(widths.max(), 1.0))
+    width_top, width_mid, width_bottom = (_band_mean(widths, f) for f in (0.1, 0.5, 0.9))
+    bulge = (width_mid - 0.5 * (width_top + width_bottom)) / max(width_bottom, 1.0)
+    max_bulge = c.max_bulge + 1.5 / max(width_bottom, 1.0)
     accepted = (
         taper <= c.max_taper
         and c.min_fill <= fill <= c.max_fill
         and solidity >= c.min_solidity
         and c.min_aspect <= aspect <= c.max_aspect
-        and residual <= c.max_flank_residual
+        and bulge <= max_bulge
     )
     # Each term is 1 for a textbook cone and falls to 0 at its threshold.
     taper_s = _ramp(c.max_taper - taper, 0.0, c.max_taper - 0.4)
     fill_s = min(_ramp(fill - c.min_fill, 0.0, 0.1), _ramp(c.max_fill - fill, 0.0, 0.1))
     solidity_s = _ramp(solidity - c.min_solidity, 0.0, 0.9 - c.min_solidity)
-    flank_s = _ramp(c.max_flank_residual - residual, 0.0, 0.5 * c.max_flank_residual)
+    flank_s = _ramp(max_bulge - bulge, 0.0, 0.5 * c.max_bulge)
     size_s = _ramp(float(mask_area), 0.0, 4.0 * c.min_area_px)
     score = 0.25 * (taper_s + fill_s + solidity_s + flank_s) * (0.5 + 0.5 * size_s)
     return ShapeReport(
@@ -218,10 +236,18 @@ def measure_shape(piece: np.ndarray, mask_area: int, config: ConeDetectorConfig)
         fill=float(fill),
         solidity=float(solidity),
         aspect=float(aspect),
-        flank_residual=residual,
+        bulge=float(bulge),
         score=float(np.clip(score, 0.0, 1.0)) if accepted else 0.0,
         accepted=bool(accepted),
     )
+
+
+def _band_mean(widths: np.ndarray, fraction: float) -> float:
+    """Mean row width over the rows within +-5 % of the height around `fraction` of it (at least one row)."""
+    h = widths.size
+    lo = min(h - 1, int(round((fraction - 0.05) * h)))
+    hi = max(lo + 1, int(round((fraction + 0.05) * h)))
+    return float(widths[lo:hi].mean())
 
 
 def _ramp(x: float, lo: float, span: float) -> float:
@@ -231,6 +257,34 @@ def _ramp(x: float, lo: float, span: float) -> float:
     return float(min(1.0, max(0.0, (x - lo) / span)))
 
 
-def _stat_box(stat: np.ndarray) -> tuple[int, int, int, int]:
-    x, y, w, h = (int(v) for v in stat[:4])
-    return (x, y, x + w, y + h)
+@dataclass(frozen=True)
+class _Piece:
+    """One colour blob: outline, box, filled area, share of strict-orange pixels, and the mean width of its top
+    and bottom sixth (what stacking band pieces needs)."""
+
+    contour: np.ndarray
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    area: int
+    core_fraction: float
+    top_width: float
+    bottom_width: float
+
+    @property
+    def cx(self) -> float:
+        return 0.5 * (self.x0 + self.x1)
+
+
+def _piece(contour: np.ndarray, rect: tuple[int, int, int, int], core: np.ndarray) -> _Piece:
+    x, y, w, h = rect
+    filled = np.zeros((h, w), np.uint8)
+    cv2.drawContours(filled, [contour], -1, 1, thickness=cv2.FILLED, offset=(-x, -y))
+    inside = filled.view(bool)
+    area = int(np.count_nonzero(inside))
+    core_count = int(np.count_nonzero(core[y : y + h, x : x + w][inside]))
+    rows = max(1, h // 6)
+    top = np.count_nonzero(filled[:rows]) / rows
+    bottom = np.count_nonzero(filled[h - rows :]) / rows
+    return _Piece(contour, x, y, x + w, y + h, area, core_count / max(area, 1), float(top), float(bottom))

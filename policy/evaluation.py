@@ -1,0 +1,227 @@
+"""The evaluation harness behind `sanav eval`: fixed seeds per episode index, metrics with Wilson intervals.
+
+Episode i of a run with seed S always uses env seed S + i, whichever worker runs it, so two controllers
+evaluated with the same seed meet exactly the same layouts and obstacle motions, and a result can be
+reproduced from its JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from safety.rules import Outcome
+
+
+class Controller(Protocol):
+    name: str
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (95% by default); (0, 1) when n == 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return low, high
+
+
+@dataclass
+class EpisodeResult:
+    index: int
+    seed: int
+    outcome: str
+    stats: dict[str, float]
+    trajectory: list[tuple[float, float]] | None = None
+    obstacles: list[list[tuple[float, float]]] | None = None
+    target_xy: tuple[float, float] | None = None
+
+
+def make_controller(spec: str) -> Controller:
+    """'scripted' for the baseline, or a checkpoint path for a learned policy."""
+    if spec == "scripted":
+        from policy.scripted import ScriptedController
+
+        return ScriptedController()
+    from policy.checkpoint import load_controller
+
+    return load_controller(spec)
+
+
+def run_episode(env, controller: Controller, index: int, seed: int, record: bool = False) -> EpisodeResult:
+    """One episode with env seed `seed`; records the trajectory when asked (for plots)."""
+    obs, info = env.reset(seed=seed)
+    controller.reset()
+    trajectory = [tuple(info["robot_pose"][:2])] if record else None
+    obstacles = [[tuple(p) for p in env.unwrapped.world.obstacle_xy]] if record else None
+    target_xy = tuple(info["target_xy"]) if record else None
+    while True:
+        obs, _reward, terminated, truncated, info = env.step(controller.act(obs))
+        if record:
+            trajectory.append(tuple(info["robot_pose"][:2]))
+            obstacles.append([tuple(p) for p in env.unwrapped.world.obstacle_xy])
+        if terminated or truncated:
+            return EpisodeResult(index, seed, info["outcome"], info["episode_stats"], trajectory, obstacles, target_xy)
+
+
+def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int]) -> list[EpisodeResult]:
+    import torch
+
+    torch.set_num_threads(1)
+    import sim  # noqa: F401  (registers the env)
+    from sim.env import CrowdNavEnv
+
+    scenario, controller_spec, env_kwargs, indices, seed, record_first = args
+    env = CrowdNavEnv(scenario=scenario, **env_kwargs)
+    controller = make_controller(controller_spec)
+    out = [run_episode(env, controller, i, seed + i, record=i < record_first) for i in indices]
+    env.close()
+    return out
+
+
+def evaluate(
+    scenario: str,
+    controller_spec: str,
+    episodes: int,
+    seed: int = 0,
+    workers: int | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    record_first: int = 0,
+    progress: Callable[[int], None] | None = None,
+) -> list[EpisodeResult]:
+    """Run `episodes` episodes split over worker processes; results come back ordered by index."""
+    workers = max(1, min(workers or os.cpu_count() or 1, episodes))
+    env_kwargs = env_kwargs or {}
+    chunk = max(1, min(10, episodes // (workers * 4) or 1))
+    jobs = [
+        (scenario, controller_spec, env_kwargs, list(range(i, min(i + chunk, episodes))), seed, record_first)
+        for i in range(0, episodes, chunk)
+    ]
+    results: list[EpisodeResult] = []
+    if workers == 1:
+        for job in jobs:
+            batch = _worker(job)
+            results.extend(batch)
+            if progress:
+                progress(len(batch))
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for batch in pool.imap_unordered(_worker, jobs):
+                results.extend(batch)
+                if progress:
+                    progress(len(batch))
+    return sorted(results, key=lambda r: r.index)
+
+
+def _mean(values: Iterable[float]) -> float | None:
+    values = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(values)) if values else None
+
+
+def summarise(results: list[EpisodeResult], scenario: str, controller_spec: str, seed: int) -> dict[str, Any]:
+    """The metrics of design.md section 6; rates sum to 1."""
+    n = len(results)
+    counts = {o.value: sum(r.outcome == o.value for r in results) for o in Outcome}
+    collisions = counts["collision_obstacle"] + counts["collision_wall"]
+    successes = [r for r in results if r.outcome == Outcome.SUCCESS.value]
+    spl = [
+        (r.stats["optimal_path_m"] / max(r.stats["path_length_m"], r.stats["optimal_path_m"], 1e-9))
+        if r.outcome == Outcome.SUCCESS.value
+        else 0.0
+        for r in results
+    ]
+
+    def rate(k: int) -> float:
+        return k / n if n else 0.0
+
+    return {
+        "scenario": scenario,
+        "policy": controller_spec,
+        "seed": seed,
+        "episodes": n,
+        "success_rate": rate(counts["success"]),
+        "success_ci95": wilson_interval(counts["success"], n),
+        "collision_rate": rate(collisions),
+        "collision_ci95": wilson_interval(collisions, n),
+        "collision_obstacle_rate": rate(counts["collision_obstacle"]),
+        "collision_wall_rate": rate(counts["collision_wall"]),
+        "timeout_rate": rate(counts["timeout"]),
+        "timeout_ci95": wilson_interval(counts["timeout"], n),
+        "mean_time_s": _mean(r.stats["time_s"] for r in successes),
+        "mean_path_length_m": _mean(r.stats["path_length_m"] for r in successes),
+        "spl": float(np.mean(spl)) if spl else 0.0,
+        "mean_min_clearance_m": _mean(r.stats["min_clearance_m"] for r in results),
+        "target_in_view_fraction": _mean(r.stats["target_in_view_fraction"] for r in results),
+        "jerk_rms_mps3": _mean(r.stats["jerk_rms_mps3"] for r in results),
+        "time_within_0.45m_s": _mean(r.stats["time_within_0.45m_s"] for r in results),
+        "time_within_1.2m_s": _mean(r.stats["time_within_1.2m_s"] for r in results),
+        "outcomes": [r.outcome for r in results],
+    }
+
+
+def write_json(summary: dict[str, Any], path: Path) -> None:
+    """Atomic write, so a reader never sees half a result."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2))
+    tmp.replace(path)
+
+
+def plot_trajectories(results: list[EpisodeResult], scenario_name: str, path: Path) -> None:
+    """Top-down plot of the recorded episodes: robot path, obstacle tracks, target, outcome."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sim.scenarios import load_scenario
+
+    scenario = load_scenario(scenario_name)
+    recorded = [r for r in results if r.trajectory]
+    if not recorded:
+        return
+    cols = min(4, len(recorded))
+    rows = math.ceil(len(recorded) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows * scenario.arena_y_m / scenario.arena_x_m + 0.4))
+    axes = np.atleast_1d(axes).ravel()
+    hx, hy = scenario.half_extent
+    colours = {"success": "tab:green", "collision_obstacle": "tab:red", "collision_wall": "tab:orange", "timeout": "tab:gray"}
+    for ax, r in zip(axes, recorded, strict=False):
+        ax.add_patch(plt.Rectangle((-hx, -hy), 2 * hx, 2 * hy, fill=False, color="k"))
+        tracks = np.array(r.obstacles)
+        for k in range(tracks.shape[1] if tracks.ndim == 3 else 0):
+            ax.plot(tracks[:, k, 0], tracks[:, k, 1], color="0.6", lw=0.8)
+            ax.add_patch(plt.Circle(tracks[-1, k], scenario.obstacles.radius_m, color="0.3"))
+        traj = np.array(r.trajectory)
+        ax.plot(traj[:, 0], traj[:, 1], color=colours.get(r.outcome, "b"), lw=1.5)
+        ax.plot(*traj[0], "o", color="tab:blue", ms=4)
+        ax.plot(*r.target_xy, "^", color="tab:orange", ms=8)
+        ax.set_title(f"#{r.index} {r.outcome} {r.stats['time_s']:.1f}s", fontsize=8)
+        ax.set_xlim(-hx - 0.1, hx + 0.1)
+        ax.set_ylim(-hy - 0.1, hy + 0.1)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    for ax in axes[len(recorded) :]:
+        ax.axis("off")
+    fig.suptitle(f"{scenario_name}: robot paths (blue dot start, orange triangle target)", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,172 @@
+"""The one `sanav` command line (design.md section 7)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="sanav: SAN-TD3 crowd navigation, sim to robot.")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (report medians of several runs).")
+app.add_typer(bench_app, name="bench")
+console = Console()
+err_console = Console(stderr=True)
+
+DEFAULT_POLICY = "scripted"
+
+
+def _fail(message: str, code: int = 2) -> None:
+    err_console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code)
+
+
+def _scenario_or_exit(name: str):
+    from sim.scenarios import ScenarioError, load_scenario
+
+    try:
+        return load_scenario(name)
+    except ScenarioError as exc:
+        _fail(str(exc))
+
+
+@app.command()
+def scenarios() -> None:
+    """List the built-in scenarios (a TOML file with the same keys defines your own)."""
+    from sim.scenarios import BUILTIN
+
+    table = Table(title="sanav scenarios")
+    for col in ("name", "arena", "obstacles", "motion", "description"):
+        table.add_column(col)
+    for s in BUILTIN.values():
+        o = s.obstacles
+        table.add_row(
+            s.name, f"{s.arena_x_m:g} x {s.arena_y_m:g} m", f"{o.count} x r{o.radius_m:g} h{o.height_m:g}", o.motion,
+            s.description,
+        )
+    console.print(table)
+
+
+def _summary_table(summary: dict) -> Table:
+    def ci(key: str) -> str:
+        lo, hi = summary[key]
+        return f"[{lo:.3f}, {hi:.3f}]"
+
+    def num(key: str, fmt: str = "{:.3f}") -> str:
+        value = summary.get(key)
+        return "-" if value is None else fmt.format(value)
+
+    table = Table(title=f"{summary['scenario']} - {summary['policy']} - {summary['episodes']} episodes, seed {summary['seed']}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_column("95% interval", justify="right")
+    table.add_row("success rate", num("success_rate"), ci("success_ci95"))
+    table.add_row("collision rate", num("collision_rate"), ci("collision_ci95"))
+    table.add_row("  obstacle / wall", f"{summary['collision_obstacle_rate']:.3f} / {summary['collision_wall_rate']:.3f}", "")
+    table.add_row("timeout rate", num("timeout_rate"), ci("timeout_ci95"))
+    table.add_row("mean time on success (s)", num("mean_time_s", "{:.2f}"), "")
+    table.add_row("mean path on success (m)", num("mean_path_length_m", "{:.2f}"), "")
+    table.add_row("SPL", num("spl"), "")
+    table.add_row("mean minimum clearance (m)", num("mean_min_clearance_m"), "")
+    table.add_row("target in view (fraction of steps)", num("target_in_view_fraction"), "")
+    table.add_row("jerk RMS (m/s^3)", num("jerk_rms_mps3", "{:.2f}"), "")
+    if summary.get("time_within_1.2m_s"):
+        table.add_row("time within 0.45 m / 1.2 m of a pedestrian (s)", f"{num('time_within_0.45m_s', '{:.2f}')} / {num('time_within_1.2m_s', '{:.2f}')}", "")
+    return table
+
+
+@app.command("eval")
+def eval_cmd(
+    scenario: Annotated[str, typer.Option(help="Built-in scenario name or a TOML file.")] = "dynamic8",
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes; episode i uses seed + i.")] = 200,
+    seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
+    policy: Annotated[str, typer.Option(help="'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write the summary as JSON here.")] = None,
+    plot: Annotated[Path | None, typer.Option(help="Write a trajectory plot (PNG) of the first episodes.")] = None,
+    plot_episodes: Annotated[int, typer.Option(help="Episodes drawn in the plot.")] = 8,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
+    noise: Annotated[bool, typer.Option(help="D435 depth noise and holes on/off.")] = True,
+    latency: Annotated[float, typer.Option(help="Actuation latency in seconds (robustness rows).")] = 0.0,
+) -> None:
+    """Fast in-process benchmark of a controller on a scenario."""
+    from tqdm import tqdm
+
+    from policy.evaluation import evaluate, plot_trajectories, summarise, write_json
+    from sim.d435 import D435Config
+    from sim.world import WorldConfig
+
+    _scenario_or_exit(scenario)
+    if policy != "scripted" and not Path(policy).is_file():
+        _fail(f"policy {policy}: no such checkpoint file (use 'scripted' for the baseline controller)")
+    env_kwargs = {}
+    if not noise:
+        env_kwargs["camera"] = D435Config().noiseless()
+    if latency:
+        env_kwargs["world"] = WorldConfig(actuation_latency_s=latency)
+    with tqdm(total=episodes, desc=f"eval {scenario}", unit="ep", file=sys.stderr) as bar:
+        results = evaluate(
+            scenario, policy, episodes, seed=seed, workers=workers, env_kwargs=env_kwargs,
+            record_first=plot_episodes if plot else 0, progress=bar.update,
+        )
+    summary = summarise(results, scenario, policy, seed)
+    summary["noise"] = noise
+    summary["actuation_latency_s"] = latency
+    console.print(_summary_table(summary))
+    if json_path:
+        write_json(summary, json_path)
+        console.print(f"wrote {json_path}")
+    if plot:
+        plot_trajectories(results, scenario, plot)
+        console.print(f"wrote {plot}")
+
+
+@app.command("render-scenarios")
+def render_scenarios(
+    out: Annotated[Path, typer.Option(help="Output folder for the PNGs.")] = Path("docs/scenarios"),
+    names: Annotated[list[str] | None, typer.Argument(help="Scenarios (default: all built-ins).")] = None,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Write a PNG per scenario: top-down view, the camera's RGB and its depth."""
+    from sim.render import render_scenario_png
+    from sim.scenarios import BUILTIN
+
+    for name in names or list(BUILTIN):
+        _scenario_or_exit(name)
+        path = render_scenario_png(name, out / f"{Path(name).stem}.png", seed=seed)
+        console.print(f"wrote {path}")
+
+
+@bench_app.command("sim")
+def bench_sim(
+    scenario: Annotated[str, typer.Option()] = "dynamic12",
+    steps: Annotated[int, typer.Option(help="Steps per run.")] = 3000,
+    runs: Annotated[int, typer.Option(help="Runs; the median is reported.")] = 5,
+    json_path: Annotated[Path | None, typer.Option("--json")] = None,
+) -> None:
+    """Environment steps per second on one core (depth, detection emulation and reward included)."""
+    from sim.bench import bench_sim as run
+
+    _scenario_or_exit(scenario)
+    result = run(scenario=scenario, steps=steps, runs=runs)
+    table = Table(title=f"sanav bench sim ({scenario}, one process)")
+    table.add_column("measure")
+    table.add_column("median", justify="right")
+    table.add_column("runs", justify="right")
+    for key, value in result.items():
+        if isinstance(value, dict):
+            table.add_row(key, f"{value['median']:.1f}", ", ".join(f"{v:.0f}" for v in value["runs"]))
+    console.print(table)
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=2))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
