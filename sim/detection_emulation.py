@@ -28,7 +28,7 @@ _RING = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
 class DetectionEmulation:
     """Error model of the detector (ours; set all to 0 for a perfect detector)."""
 
-    max_range_m: float = 6.0
+    max_range_m: float = 10.0
     min_visible_fraction: float = 0.25
     dropout: float = 0.03
     dropout_per_occlusion: float = 0.3

@@ -45,7 +45,7 @@ def draw_top_down(ax, env, trajectory: np.ndarray | None = None) -> None:
     ax.set_aspect("equal")
 
 
-def render_scenario_png(name: str, path: Path, seed: int = 0, steps: int = 15) -> Path:
+def render_scenario_png(name: str, path: Path, seed: int = 0, steps: int = 5) -> Path:
     """Reset the scenario with `seed`, drive a few scripted steps so things move, and save the three views."""
     import matplotlib
 

@@ -54,7 +54,7 @@ def steps(draw: st.DrawFn) -> dict:
     elif r < 82:
         step["policy"] = (
             draw(st.floats(allow_nan=True, allow_infinity=True)),
-            draw(st.floats(-3.0, 3.0, allow_nan=True)),
+            draw(st.one_of(st.floats(-3.0, 3.0), st.just(math.nan))),
         )
     r = roll()
     if r < 40:
@@ -188,6 +188,9 @@ def check_tick(ref: Reference, result: TickResult, t: float) -> None:
         assert out.is_zero and (result.state is SafetyState.FAULT or result.state.is_terminal)
 
     if not out.is_zero:
+        assert result.hold_reasons == ()
+    if not result.hold_reasons:
+        # The policy's shaped command passed (it may itself be zero): every pass condition must hold.
         assert result.state is SafetyState.RUNNING and not ref.estop
         assert ref.start_at is not None and t - ref.start_at < cfg.limits.timeout_s
         assert ref.range_at is not None and t - ref.range_at < cfg.ultrasonic_timeout_s
@@ -204,9 +207,6 @@ def check_tick(ref: Reference, result: TickResult, t: float) -> None:
         assert out.v_mps - ref.prev_output.v_mps <= acc.linear_mps2 * dt + EPS
         assert ref.prev_output.v_mps - out.v_mps <= acc.brake_mps2 * dt + EPS
         assert abs(out.w_radps - ref.prev_output.w_radps) <= acc.angular_radps2 * dt + EPS
-        assert result.hold_reasons == ()
-    else:
-        assert result.hold_reasons, "a zero command always says why"
 
     if clock_ok:
         ref.last_tick = t
@@ -218,8 +218,7 @@ def check_tick(ref: Reference, result: TickResult, t: float) -> None:
 COMMON = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
 
 
-@COMMON
-@settings(max_examples=1500)
+@settings(COMMON, max_examples=1500)
 @given(
     trace=st.lists(steps(), min_size=1, max_size=60),
     t0=st.sampled_from([0.0, 1.0, 12345.678]),
@@ -230,8 +229,7 @@ def test_gate_invariants_hold_on_random_traces(trace: list[dict], t0: float, tim
     run_trace(SafetySupervisor(config), trace, t0)
 
 
-@COMMON
-@settings(max_examples=800)
+@settings(COMMON, max_examples=800)
 @given(
     trace=st.lists(steps(), min_size=1, max_size=60),
     slowdown=st.sampled_from([None, 0.40]),
@@ -267,8 +265,7 @@ def approaches(draw: st.DrawFn) -> list[dict]:
     return trace
 
 
-@COMMON
-@settings(max_examples=800)
+@settings(COMMON, max_examples=800)
 @given(trace=approaches())
 def test_gate_never_passes_a_command_inside_the_stop_distance_on_approach(trace: list[dict]):
     sup = SafetySupervisor()

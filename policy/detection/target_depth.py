@@ -37,7 +37,8 @@ def target_depth_from_box(
     tiny and sub-pixel boxes still get a reading. Boxes wholly outside the image give None.
     """
     height, width = depth_m.shape[:2]
-    x0, y0, x1, y1 = box_xyxy
+    # Plain Python floats: math on numpy scalars would cost more than the whole look-up.
+    x0, y0, x1, y1 = box_xyxy.tolist() if isinstance(box_xyxy, np.ndarray) else (float(v) for v in box_xyxy)
     cx = 0.5 * (x0 + x1)
     cy = 0.5 * (y0 + y1)
     half_w = 0.5 * centre_fraction * (x1 - x0)
