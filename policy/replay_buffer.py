@@ -63,7 +63,7 @@ class ReplayBuffer:
     def __init__(
         self,
         capacity: int,
-        spec: ObservationSpec = ObservationSpec(),
+        spec: ObservationSpec | None = None,
         n_envs: int = 1,
         n_step: int = 3,
         gamma: float = 0.99,
@@ -74,6 +74,7 @@ class ReplayBuffer:
             raise ValueError("capacity must hold at least two steps per env")
         if n_step < 1:
             raise ValueError("n_step must be >= 1")
+        spec = spec or ObservationSpec()
         self.spec = spec
         self.n_envs = n_envs
         self.n_step = n_step
@@ -186,14 +187,28 @@ class ReplayBuffer:
 
     # ---------------------------------------------------------------- sampling
 
+    def _complete(self, slot: np.ndarray, env: np.ndarray) -> np.ndarray:
+        """Whether each (slot, env) holds a transition whose next observation is still stored."""
+        ids = self._flat["episode_id"]
+        steps = self._flat["episode_step"]
+        here = slot * self.n_envs + env
+        after = ((slot + 1) % self.steps_per_env) * self.n_envs + env
+        return self._flat["has_transition"][here] & (ids[after] == ids[here]) & (steps[after] == steps[here] + 1)
+
+    def valid_slots(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every (slot, env) that `sample` may return, for tests and inspection."""
+        slot, env = np.meshgrid(np.arange(self.steps_per_env), np.arange(self.n_envs), indexing="ij")
+        slot, env = slot.ravel(), env.ravel()
+        stored = slot < self.filled[env]
+        keep = stored & self._complete(slot, env)
+        return slot[keep], env[keep]
+
     def _sample_slots(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
         """Uniform over stored steps that have a transition and whose next observation is still stored."""
         total = len(self)
         if total == 0:
             raise ValueError("the replay buffer is empty")
         bounds = np.cumsum(self.filled)
-        ids = self._flat["episode_id"]
-        steps = self._flat["episode_step"]
         slots = np.empty(batch_size, np.int64)
         envs = np.empty(batch_size, np.int64)
         todo = np.arange(batch_size)
@@ -201,9 +216,7 @@ class ReplayBuffer:
             drawn = self.rng.integers(0, total, size=todo.size)
             env = np.searchsorted(bounds, drawn, side="right")
             slot = drawn - (bounds[env] - self.filled[env])
-            here = slot * self.n_envs + env
-            after = ((slot + 1) % self.steps_per_env) * self.n_envs + env
-            ok = self._flat["has_transition"][here] & (ids[after] == ids[here]) & (steps[after] == steps[here] + 1)
+            ok = self._complete(slot, env)
             slots[todo[ok]] = slot[ok]
             envs[todo[ok]] = env[ok]
             todo = todo[~ok]
@@ -255,7 +268,11 @@ class ReplayBuffer:
         "discount" (B,) = gamma^k or 0 after a terminal, "n_steps" (B,) = k, "terminated" (B,).
         `augment=False` turns the random shift off (the frames come back unshifted).
         """
-        slots, envs = self._sample_slots(batch_size)
+        return self.gather(*self._sample_slots(batch_size), augment=augment)
+
+    def gather(self, slots: np.ndarray, envs: np.ndarray, augment: bool = True) -> dict[str, object]:
+        """The batch `sample` returns, for given (slot, env) pairs that hold a complete transition."""
+        batch_size = len(slots)
         flat_ids = self._flat["episode_id"]
         flat_steps = self._flat["episode_step"]
         episode = flat_ids[slots * self.n_envs + envs]
@@ -280,6 +297,8 @@ class ReplayBuffer:
             n_steps += take
             terminal |= take & terminated_here
             alive = take & ~terminated_here & ~self._flat["truncated"][here]
+        if not n_steps.all():
+            raise ValueError("gather() was given a slot without a complete transition (see valid_slots())")
         discount = np.where(terminal, 0.0, self.gamma**n_steps).astype(np.float32)
         next_slots = (slots + n_steps) % self.steps_per_env
         both = self._windows(np.concatenate((slots, next_slots)), np.concatenate((envs, envs)), augment)

@@ -3,11 +3,13 @@
 Each of the last 20 steps is one token of 5 numbers: the target's image-plane centre u, v and its
 visibility (from `target_history`) and the action v, w taken (from `action_history`, scaled to [-1, 1]).
 Tokens are embedded, given a sinusoidal position code ("how many steps ago"), and a learned summary token
-is prepended. One pre-norm transformer block (multi-head self-attention over all 21 tokens + MLP) lets
-every step attend to every other; the block's outputs are mean-pooled over the valid tokens (the summary
-token included) and projected to the paper's 128 features. Mean pooling (rather than reading the summary
-token alone) is what makes the history tokens' attention to each other count: with one block, a
-summary-token readout would only ever use the summary token's own attention row.
+is prepended. One multi-head self-attention layer (pre-norm, residual) over all 21 tokens lets every step
+attend to every other, which is the paper's formula softmax(QK^T / sqrt(d)) V; its outputs are
+mean-pooled over the valid tokens (the summary token included) and projected to the paper's 128
+features. Mean pooling (rather than reading the summary token alone) is what makes the history tokens'
+attention to each other count: with one layer, a summary-token readout would only ever use the summary
+token's own attention row. There is no feed-forward block after the attention: the paper describes none,
+and on 2 CPU cores it cost a third of the SAN's time for a 5-number token.
 
 Padding: `history_mask` is 0 for rows before the episode began. Those rows are masked as keys, so no token
 attends to them (their weight is exactly 0), their content is zeroed, and the pool skips them. The summary
@@ -42,7 +44,7 @@ class SanConfig:
     """SAN sizes (ours, except the 20 steps and the 128 outputs, which are the paper's).
 
     32 dimensions carry 5 numbers per token comfortably and keep the SAN's share of a TD3 update on
-    2 CPU cores small (64 doubled the update's cost for no reason we could measure).
+    2 CPU cores small (64 dimensions cost about 1.6x as much).
     """
 
     history_len: int = HISTORY_LEN
@@ -85,8 +87,6 @@ class SelfAttentionNetwork(nn.Module):
         self.norm_attention = nn.LayerNorm(dim)
         self.qkv = nn.Linear(dim, 3 * dim)
         self.attention_out = nn.Linear(dim, dim)
-        self.norm_mlp = nn.LayerNorm(dim)
-        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
         self.norm_out = nn.LayerNorm(dim)
         self.out = nn.Linear(dim, config.out_features)
         self.out_features = config.out_features
@@ -120,7 +120,6 @@ class SelfAttentionNetwork(nn.Module):
         else:
             attended = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)
         x = x + self.attention_out(attended.transpose(1, 2).reshape(batch, length + 1, dim))
-        x = x + self.mlp(self.norm_mlp(x))
         pool = token_valid.to(x.dtype)[..., None]
         pooled = (x * pool).sum(dim=1) / pool.sum(dim=1)
         features = self.out(self.norm_out(pooled))

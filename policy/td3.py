@@ -30,7 +30,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from policy.networks import Actor, ActionScaler, Encoder, NetworkConfig, TwinCritic, obs_to_tensors
+from policy.networks import ActionScaler, Actor, Encoder, NetworkConfig, TwinCritic, obs_to_tensors
+from policy.san import attention_to_history
 from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
 
 ACTION_LOW = np.array([V_MIN_MPS, -W_MAX_RADPS], np.float32)
@@ -115,8 +116,15 @@ class TD3Agent:
     def update(self, batch: Mapping[str, object]) -> dict[str, float]:
         """One TD3 step on a replay-buffer sample; returns the losses (actor_loss only on delayed steps)."""
         data = batch_to_tensors(batch)
-        action = self.scaler.to_normalised(data["action"])
+        features, stats = self.critic_update(data)
+        self.updates += 1
+        if self.updates % self.config.policy_delay == 0:
+            stats.update(self.actor_update(features.detach()))
+            self.update_targets()
+        return stats
 
+    def critic_update(self, data: Mapping[str, object]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Steps 1-2: TD target from the target nets, then one optimiser step on encoder + twin critics."""
         with torch.no_grad():
             next_features = self.encoder_target(data["next_obs"])
             next_action = self.smoothed_target_action(next_features)
@@ -124,28 +132,30 @@ class TD3Agent:
             target_q = data["reward"] + data["discount"] * next_q
 
         features = self.encoder(data["obs"])
-        q = self.critic(features, action)  # (2, B)
+        q = self.critic(features, self.scaler.to_normalised(data["action"]))  # (2, B)
         critic_loss = F.mse_loss(q[0], target_q) + F.mse_loss(q[1], target_q)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
-        self.updates += 1
-
         stats = {"critic_loss": critic_loss.item(), "q1": q[0].mean().item(), "target_q": target_q.mean().item()}
-        if self.updates % self.config.policy_delay == 0:
-            detached = features.detach()
-            actor_loss = -self.critic(detached, self.actor(detached))[0].mean()
-            actor_params = list(self.actor.parameters())
-            # Gradients for the actor only: the critic's own parameters are not the actor's to change.
-            grads = torch.autograd.grad(actor_loss, actor_params)
-            for param, grad in zip(actor_params, grads, strict=True):
-                param.grad = grad
-            self.actor_optimizer.step()
-            stats["actor_loss"] = actor_loss.item()
-            soft_update(self.encoder_target, self.encoder, self.config.tau)
-            soft_update(self.actor_target, self.actor, self.config.tau)
-            soft_update(self.critic_target, self.critic, self.config.tau)
-        return stats
+        return features, stats
+
+    def actor_update(self, features: torch.Tensor) -> dict[str, float]:
+        """Step 3a: maximise Q1(f, actor(f)) over the actor head only; `features` come in detached."""
+        actor_loss = -self.critic(features, self.actor(features))[0].mean()
+        actor_params = list(self.actor.parameters())
+        # Gradients for the actor only: the critic's parameters are not the actor loss's to change.
+        grads = torch.autograd.grad(actor_loss, actor_params)
+        for param, grad in zip(actor_params, grads, strict=True):
+            param.grad = grad
+        self.actor_optimizer.step()
+        return {"actor_loss": actor_loss.item()}
+
+    def update_targets(self) -> None:
+        """Step 3b: every target network moves tau of the way to its online network."""
+        soft_update(self.encoder_target, self.encoder, self.config.tau)
+        soft_update(self.actor_target, self.actor, self.config.tau)
+        soft_update(self.critic_target, self.critic, self.config.tau)
 
     # ---------------------------------------------------------------- acting
 
@@ -155,8 +165,9 @@ class TD3Agent:
         """Action(s) for one observation dict (-> (2,)) or a batch (-> (N, 2)), raw m/s and rad/s.
 
         `noise_std` is exploration noise in normalised units (0.1 = 10% of each half-range); the result is
-        clipped to the action bounds. `return_attention` also returns the SAN's summary-token attention over
-        the 20 history rows ((20,) or (N, 20); None without SAN) for the dashboard.
+        clipped to the action bounds. `return_attention` also returns the attention each of the 20 history rows
+        receives in the SAN ((20,) or (N, 20), see `policy.san.attention_to_history`; None without SAN),
+        for the dashboard.
         """
         tensors = obs_to_tensors(obs)
         single = np.ndim(obs["depth"]) == 2
@@ -167,7 +178,7 @@ class TD3Agent:
                 action = action + self._gaussian(action.shape, noise_std)
             raw = self.scaler.to_raw(action.clamp(-1.0, 1.0)).numpy()
         raw = np.clip(raw, ACTION_LOW, ACTION_HIGH)
-        attention = None if weights is None else weights[:, :, 0, 1:].mean(dim=1).numpy()
+        attention = None if weights is None else attention_to_history(weights, tensors["history_mask"]).numpy()
         if single:
             raw = raw[0]
             attention = None if attention is None else attention[0]
@@ -257,29 +268,38 @@ def bench_td3_updates(
     warmup: int = 10,
     network: NetworkConfig | None = None,
     num_threads: int | None = 2,
+    buffer_steps: int = 2000,
 ) -> dict[str, float]:
-    """Updates per second at `batch_size` (update only, batches pre-sampled) and with sampling included."""
+    """Updates per second at `batch_size`: update only (batches pre-sampled), and with sampling included.
+
+    Reports the mean rate and the rate of the median update: the machine is shared, and the median is
+    the one that other processes' bursts move least.
+    """
     if num_threads:
         torch.set_num_threads(num_threads)
     network = network or NetworkConfig()
-    buffer = synthetic_buffer(network=network)
+    buffer = synthetic_buffer(steps=buffer_steps, network=network)
     agent = TD3Agent(TD3Config(network=network))
     batches = [buffer.sample(batch_size) for _ in range(8)]
     for i in range(warmup):
         agent.update(batches[i % len(batches)])
-    start = time.perf_counter()
+    update_s = []
     for i in range(n_updates):
+        start = time.perf_counter()
         agent.update(batches[i % len(batches)])
-    update_only = time.perf_counter() - start
-    start = time.perf_counter()
+        update_s.append(time.perf_counter() - start)
+    with_sampling_s = []
     for _ in range(n_updates):
+        start = time.perf_counter()
         agent.update(buffer.sample(batch_size))
-    with_sampling = time.perf_counter() - start
+        with_sampling_s.append(time.perf_counter() - start)
     return {
         "batch_size": batch_size,
-        "updates_per_s": n_updates / update_only,
-        "updates_per_s_with_sampling": n_updates / with_sampling,
-        "ms_per_update": 1e3 * update_only / n_updates,
+        "updates_per_s": n_updates / sum(update_s),
+        "updates_per_s_median": 1.0 / float(np.median(update_s)),
+        "updates_per_s_with_sampling": n_updates / sum(with_sampling_s),
+        "ms_per_update_median": 1e3 * float(np.median(update_s)),
+        "ms_per_update_min": 1e3 * float(np.min(update_s)),
     }
 
 

@@ -140,6 +140,36 @@ def render_scenarios(
         console.print(f"wrote {path}")
 
 
+@app.command()
+def train(
+    config: Annotated[Path | None, typer.Option(help="TOML file with TrainConfig keys.")] = None,
+    run_dir: Annotated[Path, typer.Option(help="Run folder: checkpoints, logs, learning curve.")] = Path("runs/san_td3"),
+    scenario: Annotated[str | None, typer.Option()] = None,
+    algo: Annotated[str | None, typer.Option(help="san-td3 (default), td3 (no SAN) or dqn-san.")] = None,
+    steps: Annotated[int | None, typer.Option(help="Total environment steps.")] = None,
+    hours: Annotated[float | None, typer.Option(help="Stop cleanly after this wall-clock budget.")] = None,
+    seed: Annotated[int | None, typer.Option()] = None,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --run-dir.")] = False,
+) -> None:
+    """Train SAN-TD3 (or an ablation) with checkpoints, evaluation, a CSV log and a learning curve."""
+    from policy.trainer import Trainer, load_train_config
+
+    if config is not None and not config.is_file():
+        _fail(f"train config {config}: no such file")
+    try:
+        cfg = load_train_config(config, scenario=scenario, algo=algo, total_steps=steps, hours=hours, seed=seed)
+    except (ValueError, TypeError) as exc:
+        _fail(str(exc))
+    _scenario_or_exit(cfg.scenario)
+    try:
+        trainer = Trainer(cfg, run_dir, resume=resume)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    result = trainer.run()
+    console.print(result)
+    console.print(f"policy: {run_dir / 'policy.pt'}; learning curve: {run_dir / 'learning_curve.png'}")
+
+
 @bench_app.command("sim")
 def bench_sim(
     scenario: Annotated[str, typer.Option()] = "dynamic12",

@@ -65,6 +65,12 @@ def _robot_and_target(rng: np.random.Generator, scenario: Scenario) -> tuple[np.
             yaw = float(scenario.robot_start[2])
         if scenario.target == "random":
             target = _free_point(rng, scenario, WALL_CLEARANCE_M)
+        elif scenario.target == "ahead":
+            bearing = yaw + rng.uniform(-0.4, 0.4)
+            target = robot + rng.uniform(0.8, 2.0) * np.array([np.cos(bearing), np.sin(bearing)])
+            hx_in, hy_in = hx - WALL_CLEARANCE_M, hy - WALL_CLEARANCE_M
+            if abs(target[0]) > hx_in or abs(target[1]) > hy_in:
+                continue
         elif scenario.target == "east_end":
             target = np.array([hx - 0.6, rng.uniform(-0.5, 0.5) * min(hy, 1.0)])
         else:

@@ -5,16 +5,22 @@ budget (2,000 steps/s on one core). Our worlds are special: everything stands on
 prism (cylinders for obstacles and pedestrians, axis-aligned thin boxes for walls), plus one upright cone for
 the target. All rays of one image column share the same horizontal direction, so an object's vertical face is
 met by every ray of that column at the same z-depth; the row only decides whether the ray passes over or under
-it. The work is therefore a small 2-D problem per column (objects x columns) plus one cheap pass that paints
-each column as a few constant runs, instead of a 3-D ray test per pixel and object.
+it. The work is therefore a small 2-D problem (objects x columns), after which each column is painted as a
+few constant runs with one `np.repeat`, instead of a 3-D ray test per pixel and object. The cone, whose depth
+varies per pixel, is solved exactly (a quadratic per pixel) but only inside its small image block.
 
-Camera convention (the same as the simulator's depth camera and `mj_multiRay` with unnormalised directions):
-optical axis (cos yaw, sin yaw, 0), image right (sin yaw, -cos yaw, 0), image down (0, 0, -1); pixel (r, c) has
-the camera-frame ray (u[c], v[r], 1), and the reported depth is the ray parameter t of that unnormalised ray,
+Camera convention (the simulator's depth camera, and `mj_multiRay` with unnormalised directions): optical axis
+(cos yaw, sin yaw, 0), image right (sin yaw, -cos yaw, 0), image down (0, 0, -1); pixel (r, c) has the
+camera-frame ray (u[c], v[r], 1), and the reported depth is the ray parameter t of that unnormalised ray,
 which is the z-depth.
 
-`mj_multiRay` stays the reference: `prism_scene_mjcf` + `render_depth_mujoco` build and render the same scene
-(the cone as a many-faceted mesh), and the tests check that both agree.
+`mj_multiRay` stays the reference: `MujocoReference` builds the same scene in MuJoCo (the cone as a
+many-faceted mesh) and renders it; the tests check that both agree and `bench_prism_depth` times both.
+
+Speed notes (numpy at these sizes is bound by the ~0.5-1 us per call, so the code counts calls): arrays are
+(objects, columns) so broadcasts run along the long axis; a column's objects are sorted once and the
+picture is read off the sorted order, so no per-pixel work is done except the final repeat; buffers whose
+constant parts never change are kept by CameraRays.
 """
 
 from __future__ import annotations
@@ -26,11 +32,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-_KEY_FLOOR = 1e30
-"""Z-order key of the floor run: behind every object (an object that covers a row is always hit first)."""
-_KEY_BACKGROUND = 1e300
-"""Z-order key of the 'nothing' run: behind the floor, ahead of the inf of slots that miss the column."""
 _TINY = 1e-300
+_INF = math.inf
+_SEARCH_MAX = 400
+"""Up to this many queries one np.searchsorted call beats the closed-form row count (several calls)."""
 
 
 @dataclass
@@ -47,13 +52,16 @@ def _f64(values, shape_tail: tuple[int, ...] = ()) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(values, dtype=np.float64).reshape((-1, *shape_tail)))
 
 
+def _i8(values) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(values, dtype=np.int8).reshape(-1))
+
+
 @dataclass
 class PrismScene:
     """Everything the depth camera can see, as plain arrays the simulator updates in place each step.
 
-    Moving an obstacle is `scene.cyl_xy[i] = (x, y)`; no rebuild is needed. The camera must not be inside a
-    prism (it may be above a low one). Labels are small positive integers chosen by the caller (0 means
-    "nothing hit" in the output); they must fit in int8.
+    Moving an obstacle is `scene.cyl_xy[i] = (x, y)`; nothing needs rebuilding. The camera must not be inside a
+    prism (it may be above a low one). Labels are caller-chosen int8 values, 0 reserved for "nothing hit".
     """
 
     cyl_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
@@ -72,11 +80,11 @@ class PrismScene:
         self.cyl_xy = _f64(self.cyl_xy, (2,))
         self.cyl_radius = _f64(self.cyl_radius)
         self.cyl_height = _f64(self.cyl_height)
-        self.cyl_label = np.ascontiguousarray(np.asarray(self.cyl_label, dtype=np.int8).reshape(-1))
+        self.cyl_label = _i8(self.cyl_label)
         self.box_min = _f64(self.box_min, (2,))
         self.box_max = _f64(self.box_max, (2,))
         self.box_height = _f64(self.box_height)
-        self.box_label = np.ascontiguousarray(np.asarray(self.box_label, dtype=np.int8).reshape(-1))
+        self.box_label = _i8(self.box_label)
         n, m = len(self.cyl_xy), len(self.box_min)
         if not (len(self.cyl_radius) == len(self.cyl_height) == len(self.cyl_label) == n):
             raise ValueError("cylinder arrays must all have the same length")
@@ -93,7 +101,7 @@ class DepthFrame:
     depth: (H, W) float32 z-depth in metres, np.inf where nothing is hit within max_range.
     label: (H, W) int8 label of the surface hit, 0 where nothing is hit.
     target_pixels_visible: cone pixels actually seen; target_pixels_unoccluded: cone pixels there would be if
-    nothing else existed (the ratio is the target's visible fraction).
+    nothing else existed (their ratio is the target's visible fraction).
     cylinder_index: (H, W) int16 index of the cylinder hit, -1 elsewhere; only when asked for (with_index).
     """
 
@@ -104,233 +112,408 @@ class DepthFrame:
     cylinder_index: np.ndarray | None = None
 
 
-def pinhole_rays(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> tuple[np.ndarray, ...]:
-    """Per-column u and per-row v of the camera-frame rays (u, v, 1) through pixel centres."""
-    u = (np.arange(width) + 0.5 - cx) / fx
-    v = (np.arange(height) + 0.5 - cy) / fy
-    return u, v
+class _Grid:
+    """Counting the entries of an increasing 1-D grid below a value; closed form when evenly spaced."""
+
+    def __init__(self, x: np.ndarray) -> None:
+        self.x = x
+        self.size = len(x)
+        step = (x[-1] - x[0]) / (len(x) - 1) if len(x) > 1 else 0.0
+        self.uniform = len(x) > 1 and bool(np.allclose(np.diff(x), step, rtol=1e-9, atol=0.0))
+        # count(x < q) = ceil((q - x0) / step) = ceil(q * scale + shift), clipped to [0, size].
+        self.scale = 1.0 / step if self.uniform else 0.0
+        self.shift = -x[0] * self.scale
+
+    def below(self, q: np.ndarray) -> np.ndarray:
+        """count(x < q) per element. One binary-search call for few queries, else the closed form (which
+        overwrites q)."""
+        if not self.uniform or q.size < _SEARCH_MAX:
+            return np.searchsorted(self.x, q)
+        q *= self.scale
+        q += self.shift
+        return np.clip(np.ceil(q, out=q), 0, self.size, out=q).astype(np.int64)
+
+    def upto(self, q: np.ndarray) -> np.ndarray:
+        """count(x <= q) per element (like below)."""
+        if not self.uniform or q.size < _SEARCH_MAX:
+            return np.searchsorted(self.x, q, side="right")
+        q *= self.scale
+        q += self.shift + 1.0
+        return np.clip(np.floor(q, out=q), 0, self.size, out=q).astype(np.int64)
+
+    def below_scalar(self, q: float) -> int:
+        if not self.uniform or not math.isfinite(q):
+            return int(np.searchsorted(self.x, q))
+        return min(max(math.ceil(q * self.scale + self.shift), 0), self.size)
+
+    def upto_scalar(self, q: float) -> int:
+        if not self.uniform or not math.isfinite(q):
+            return int(np.searchsorted(self.x, q, side="right"))
+        return min(max(math.floor(q * self.scale + self.shift) + 1, 0), self.size)
 
 
-def _cylinder_spans(scene: PrismScene, cam_x: float, cam_y: float, dx, dy, dd) -> tuple[np.ndarray, ...]:
-    """(W, N) ray parameters where each column's horizontal ray enters and leaves each cylinder's footprint."""
-    rel_x = scene.cyl_xy[:, 0] - cam_x
-    rel_y = scene.cyl_xy[:, 1] - cam_y
-    c = rel_x * rel_x + rel_y * rel_y - scene.cyl_radius * scene.cyl_radius
-    b = np.multiply.outer(dx, rel_x)
-    b += np.multiply.outer(dy, rel_y)
+class CameraRays:
+    """The pixel rays (u[c], v[r], 1) of a camera, with what every frame reuses. Build once per camera.
+
+    Not thread-safe: it keeps scratch buffers (one CameraRays per thread).
+    """
+
+    def __init__(self, u: np.ndarray, v: np.ndarray) -> None:
+        self.u = np.ascontiguousarray(u, dtype=np.float64)
+        self.v = np.ascontiguousarray(v, dtype=np.float64)
+        if self.u.ndim != 1 or self.v.ndim != 1 or not len(self.u) or not len(self.v):
+            raise ValueError("u and v must be non-empty 1-D arrays")
+        if np.any(np.diff(self.u) <= 0) or np.any(np.diff(self.v) <= 0):
+            raise ValueError("u and v must be strictly increasing (columns left to right, rows top down)")
+        self.width, self.height = len(self.u), len(self.v)
+        self.dd = 1.0 + self.u * self.u  # squared length of each column's horizontal direction
+        self.v2 = self.v * self.v
+        self.inv_v = np.full(self.height, _INF)  # 1 / v for rays going down, inf for the others
+        down = self.v > 0
+        self.inv_v[down] = 1.0 / self.v[down]
+        self.ones = np.ones(self.width)
+        self.one_u = np.stack((self.ones, self.u))  # (2, W): dirs = rotation @ one_u
+        self.rows = _Grid(self.v)
+        self.columns = _Grid(self.u)
+        self._scratch: dict[tuple, tuple[np.ndarray | None, ...]] = {}
+
+    @classmethod
+    def pinhole(cls, width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> CameraRays:
+        """Rays through the pixel centres of a pinhole camera: u = (c + 0.5 - cx) / fx, v likewise."""
+        return cls((np.arange(width) + 0.5 - cx) / fx, (np.arange(height) + 0.5 - cy) / fy)
+
+    def run_buffers(self, n_obj: int, floor_label: int, with_index: bool) -> tuple[np.ndarray | None, ...]:
+        """Per-column run arrays (see _paint_below_tops) whose constant entries are set once, reused."""
+        key = (n_obj, floor_label, with_index)
+        buffers = self._scratch.get(key)
+        if buffers is None:
+            width, n = self.width, n_obj
+            bounds = np.zeros((width, n + 4), np.int64)
+            bounds[:, n + 3] = self.height
+            run_t = np.full((width, n + 3), _INF, np.float32)
+            run_label = np.zeros((width, n + 3), np.int8)
+            run_label[:, n + 2] = floor_label
+            run_index = np.full((width, n + 3), -1, np.int16) if with_index else None
+            buffers = self._scratch[key] = (bounds, run_t, run_label, run_index)
+        return buffers
+
+
+def _cylinder_entries(scene: PrismScene, cam_xy, dirs, dd, t_in, miss, t_out) -> None:
+    """Write, per (cylinder, column), where the column's horizontal ray enters (and, if t_out is given,
+    leaves) the footprint, and whether it misses it.
+
+    Solves dd t^2 - 2 b t + c = 0 with b = d . p, c = |p|^2 - r^2 (p: centre from camera): a hit needs a real
+    root and the far root ahead. The entry root is taken in the cancellation-free form
+    c / (b + sqrt(b^2 - dd c)); it is negative for a camera standing over the footprint.
+    """
+    rel = scene.cyl_xy - cam_xy
+    rel_x, rel_y = rel[:, 0], rel[:, 1]
+    c = rel_x * rel_x
+    c += rel_y * rel_y
+    c -= scene.cyl_radius * scene.cyl_radius
+    c = c[:, None]
+    b = np.dot(rel, dirs)
     disc = b * b
-    disc -= np.multiply.outer(dd, c)
-    hit = disc >= 0.0
-    np.sqrt(disc, out=disc, where=hit)
-    far_num = np.add(b, disc, out=b)  # = dd * t_out; > 0 iff the footprint is (partly) ahead
-    hit &= far_num > 0.0
-    far_num[~hit] = 1.0
-    t_in = np.divide(c, far_num)  # stable form of (b - sqrt(disc)) / dd; negative if the camera is over it
-    t_out = far_num / dd[:, None]
-    return t_in, t_out, hit
+    disc -= c * dd
+    np.less(disc, 0.0, out=miss)
+    np.maximum(disc, 0.0, out=disc)
+    far = np.sqrt(disc, out=disc)
+    far += b  # dd * t_out
+    miss |= far <= 0.0
+    np.maximum(far, _TINY, out=far)
+    np.divide(c, far, out=t_in)
+    if t_out is not None:
+        np.divide(far, dd, out=t_out)
 
 
-def _box_spans(scene: PrismScene, cam_x: float, cam_y: float, inv_dx, inv_dy) -> tuple[np.ndarray, ...]:
-    """(W, M) slab-test entry and exit parameters of each column's horizontal ray into each box footprint."""
-    tx0 = np.multiply.outer(inv_dx, scene.box_min[:, 0] - cam_x)
-    tx1 = np.multiply.outer(inv_dx, scene.box_max[:, 0] - cam_x)
-    ty0 = np.multiply.outer(inv_dy, scene.box_min[:, 1] - cam_y)
-    ty1 = np.multiply.outer(inv_dy, scene.box_max[:, 1] - cam_y)
-    t_in = np.maximum(np.minimum(tx0, tx1), np.minimum(ty0, ty1))
-    t_out = np.minimum(np.maximum(tx0, tx1), np.maximum(ty0, ty1))
-    hit = (t_in <= t_out) & (t_out > 0.0)
-    return t_in, t_out, hit
+def _box_entries(scene: PrismScene, cam_xy, dirs, t_in, miss, t_out) -> None:
+    """Write the slab-test entry (and exit) parameters of each column's ray into each box footprint, and
+    whether it misses it (exit before entry, or behind the camera)."""
+    lo = scene.box_min - cam_xy
+    hi = scene.box_max - cam_xy
+    inv = np.where(dirs == 0.0, _TINY, dirs)  # 1 / 1e-300 keeps the slab test finite: no NaN
+    np.divide(1.0, inv, out=inv)
+    inv_x, inv_y = inv[0], inv[1]
+    x0, x1 = lo[:, :1] * inv_x, hi[:, :1] * inv_x
+    y0, y1 = lo[:, 1:] * inv_y, hi[:, 1:] * inv_y
+    enter = np.maximum(np.minimum(x0, x1), np.minimum(y0, y1), out=t_in)
+    leave = np.minimum(np.maximum(x0, x1, out=x0), np.maximum(y0, y1, out=y0), out=x1)
+    np.less(leave, np.maximum(enter, _TINY, out=y1), out=miss)
+    if t_out is not None:
+        t_out[...] = leave
 
 
 def render_depth(
     scene: PrismScene,
     cam_xyz,
     cam_yaw: float,
-    u: np.ndarray,
-    v: np.ndarray,
+    rays: CameraRays,
     max_range: float,
     with_index: bool = False,
 ) -> DepthFrame:
     """Exact z-depth and labels of the scene seen from a level pinhole camera (see the module docstring).
 
-    u (W,) and v (H,) are the camera-frame ray slopes (`pinhole_rays`); v must be increasing. The camera must
-    be above the floor (cam_z > 0). Hits beyond max_range count as nothing.
+    The camera must be above the floor (cam_z > 0) and outside every prism. Hits beyond max_range count as
+    nothing.
     """
     cam_x, cam_y, cam_z = float(cam_xyz[0]), float(cam_xyz[1]), float(cam_xyz[2])
-    width, height = len(u), len(v)
+    cam_xy = np.array((cam_x, cam_y))
     cos_yaw, sin_yaw = math.cos(cam_yaw), math.sin(cam_yaw)
-    # Horizontal world direction of every column's rays, and its squared length (1 + u^2).
-    dx = cos_yaw + sin_yaw * u
-    dy = sin_yaw - cos_yaw * u
-    dd = 1.0 + u * u
+    # Horizontal world direction of every column's rays (2, W): forward + u * right.
+    dirs = np.dot(np.array(((cos_yaw, sin_yaw), (sin_yaw, -cos_yaw))), rays.one_u)
 
     n_cyl, n_box = len(scene.cyl_xy), len(scene.box_min)
-    spans = []
+    n_all = n_cyl + n_box
+    obj_height = np.concatenate((scene.cyl_height, scene.box_height))
+    # Top caps can only be seen from above them; the usual camera is below every top.
+    see_caps = n_all > 0 and cam_z > obj_height.min()
+    t_in = np.empty((n_all, rays.width))
+    miss = np.empty((n_all, rays.width), bool)
+    t_out = np.empty((n_all, rays.width)) if see_caps else None
     if n_cyl:
-        spans.append(_cylinder_spans(scene, cam_x, cam_y, dx, dy, dd))
+        _cylinder_entries(
+            scene, cam_xy, dirs, rays.dd, t_in[:n_cyl], miss[:n_cyl], None if t_out is None else t_out[:n_cyl]
+        )
     if n_box:
-        with np.errstate(divide="ignore"):
-            inv_dx = 1.0 / dx
-            inv_dy = 1.0 / dy
-        spans.append(_box_spans(scene, cam_x, cam_y, inv_dx, inv_dy))
-    if len(spans) == 2:
-        t_in = np.concatenate((spans[0][0], spans[1][0]), axis=1)
-        t_out = np.concatenate((spans[0][1], spans[1][1]), axis=1)
-        hit = np.concatenate((spans[0][2], spans[1][2]), axis=1)
-        obj_height = np.concatenate((scene.cyl_height, scene.box_height))
-        obj_label = np.concatenate((scene.cyl_label, scene.box_label))
-    elif spans:
-        t_in, t_out, hit = spans[0]
-        obj_height, obj_label = (
-            (scene.cyl_height, scene.cyl_label) if n_cyl else (scene.box_height, scene.box_label)
+        _box_entries(
+            scene, cam_xy, dirs, t_in[n_cyl:], miss[n_cyl:], None if t_out is None else t_out[n_cyl:]
+        )
+    if see_caps:
+        np.maximum(t_in, _TINY, out=t_in)  # a camera standing over a low prism sees its top from t = 0
+    miss |= t_in > max_range
+    t_in[miss] = _INF
+
+    # Objects that no column sees cost nothing further.
+    obj_label = np.concatenate((scene.cyl_label, scene.box_label))
+    obj_index = np.flatnonzero(np.dot(1.0 / t_in, rays.ones))  # 1 / inf = 0 for misses
+    if len(obj_index) < n_all:
+        t_in, obj_height, obj_label = t_in[obj_index], obj_height[obj_index], obj_label[obj_index]
+        if t_out is not None:
+            t_out = t_out[obj_index]
+    obj_cyl = np.where(obj_index < n_cyl, obj_index, -1).astype(np.int16) if with_index else None
+
+    floor_row = rays.rows.below_scalar(cam_z / max_range) if scene.floor_label is not None else rays.height
+    floor_label = scene.floor_label or 0
+    if t_out is None:
+        depth, label, index = _paint_below_tops(
+            rays, cam_z, t_in, obj_height, obj_label, obj_cyl, floor_row, floor_label
         )
     else:
-        t_in = t_out = np.zeros((width, 0))
-        hit = np.zeros((width, 0), bool)
-        obj_height, obj_label = scene.cyl_height, scene.cyl_label
-    np.maximum(t_in, _TINY, out=t_in)  # camera standing over a low prism: its top starts right here
-    hit &= t_in <= max_range
-
-    # Objects no column sees cost nothing further.
-    seen = hit.any(axis=0)
-    obj_index = np.flatnonzero(seen)
-    if len(obj_index) < len(seen):
-        t_in, t_out, hit = t_in[:, obj_index], t_out[:, obj_index], hit[:, obj_index]
-        obj_height, obj_label = obj_height[obj_index], obj_label[obj_index]
-    n_obj = len(obj_index)
-
-    # Per (column, object): the rows whose rays hit it form one run [row_top, row_bottom). Bottom: the ray
-    # still above the floor where it enters (v <= cam_z / t_in). Top: below the top where it enters, or, for
-    # a camera above the top, descending onto the top cap before it leaves (v >= (cam_z - h) / t_far).
-    over = cam_z - obj_height
-    top_offset = np.maximum(over, 0.0)
-    t_far = np.where(over > 0.0, np.minimum(t_out, max_range), t_in)
-    n_slot = n_obj + 2
-    row_top = np.empty((width, n_slot), np.int64)
-    row_bottom = np.empty((width, n_slot), np.int64)
-    row_top[:, :n_obj] = np.searchsorted(v, over / t_far)
-    row_bottom[:, :n_obj] = np.searchsorted(v, cam_z / t_in, side="right")
-    # Two extra slots per column: the floor (rows whose ray meets z = 0 within range) and 'nothing'.
-    floor_row = np.searchsorted(v, cam_z / max_range) if scene.floor_label is not None else height
-    row_top[:, n_obj] = floor_row
-    row_top[:, n_obj + 1] = 0
-    row_bottom[:, n_obj:] = height
-    key = np.empty((width, n_slot))
-    key[:, :n_obj] = np.where(hit, t_in, np.inf)
-    key[:, n_obj] = _KEY_FLOOR
-    key[:, n_obj + 1] = _KEY_BACKGROUND
-    slot_t = np.empty((width, n_slot))
-    slot_t[:, :n_obj] = t_in
-    slot_t[:, n_obj] = 0.0
-    slot_t[:, n_obj + 1] = np.inf
-    slot_offset = np.empty(n_slot)
-    slot_offset[:n_obj] = top_offset
-    slot_offset[n_obj:] = (cam_z, 0.0)
-    slot_label = np.empty(n_slot, np.int8)
-    slot_label[:n_obj] = obj_label
-    slot_label[n_obj:] = (scene.floor_label or 0, 0)
-
-    # Cut each column at every run boundary; in each piece the nearest covering slot is what is seen.
-    bounds = np.concatenate((row_top, row_bottom), axis=1)
-    bounds.sort(axis=1)
-    starts, ends = bounds[:, :-1], bounds[:, 1:]
-    covers = row_top[:, None, :] <= starts[:, :, None]
-    covers &= row_bottom[:, None, :] >= ends[:, :, None]
-    piece_key = np.where(covers, key[:, None, :], np.inf)
-    winner = piece_key.argmin(axis=2)  # (W, pieces) slot index
-    flat_winner = winner + (np.arange(width) * n_slot)[:, None]
-    counts = (ends - starts).ravel()
-    # Paint: per pixel depth = max(t_side, offset / v) covers sides (offset 0), top caps and the floor.
-    col_t = np.repeat(slot_t.ravel()[flat_winner].ravel(), counts).reshape(width, height)
-    col_offset = np.repeat(slot_offset[winner].ravel(), counts).reshape(width, height)
-    col_label = np.repeat(slot_label[winner].ravel(), counts).reshape(width, height)
-    inv_v = np.zeros(height)
-    np.divide(1.0, v, out=inv_v, where=v > _TINY)
-    col_offset *= inv_v
-    depth = np.empty((height, width), np.float32)
-    np.maximum(col_t, col_offset, out=depth.T)
-    label = np.ascontiguousarray(col_label.T)
-    cylinder_index = None
-    if with_index:
-        slot_cyl = np.full(n_slot, -1, np.int16)
-        is_cyl = obj_index < n_cyl
-        slot_cyl[:n_obj][is_cyl] = obj_index[is_cyl]
-        cylinder_index = np.ascontiguousarray(
-            np.repeat(slot_cyl[winner].ravel(), counts).reshape(width, height).T
+        depth, label, index = _paint_general(
+            rays, cam_z, max_range, t_in.T, t_out.T, obj_height, obj_label, obj_cyl, floor_row, floor_label
         )
 
     visible = unoccluded = 0
     if scene.cone is not None:
         visible, unoccluded = _paint_cone(
-            scene.cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, u, v, dx, dy, dd, max_range, depth, label,
-            cylinder_index,
+            scene.cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays, dirs, max_range, depth, label, index
         )
-    return DepthFrame(depth, label, visible, unoccluded, cylinder_index)
+    return DepthFrame(depth, label, visible, unoccluded, index)
 
 
-def _cone_block(cone: TargetCone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, u, v, max_range):
-    """Image rows and columns that can contain the cone, from its bounding cylinder (scalar maths)."""
-    width, height = len(u), len(v)
-    rel_x, rel_y = cone.base_xy[0] - cam_x, cone.base_xy[1] - cam_y
-    dist = math.hypot(rel_x, rel_y)
-    if dist <= cone.radius * 1.0001:
-        return 0, height, 0, width
-    # Column c looks along bearing yaw - atan(u_c); the footprint spans bearing +- asin(R / dist).
-    fwd = rel_x * cos_yaw + rel_y * sin_yaw
-    side = rel_x * sin_yaw - rel_y * cos_yaw  # along image right
-    if fwd <= -cone.radius:
+def _floor_profile(rays: CameraRays, cam_z: float, floor_row: int, dtype=np.float32) -> np.ndarray:
+    """Per row: the floor's depth cam_z / v on rows that meet it within range, inf on the others."""
+    profile = np.multiply(cam_z, rays.inv_v, dtype=dtype)
+    profile[:floor_row] = _INF
+    return profile
+
+
+def _paint_below_tops(rays, cam_z, t_in, obj_height, obj_label, obj_cyl, floor_row, floor_label):
+    """The usual case: the camera is below every prism's top, so no top cap can be seen. t_in: (n, W).
+
+    Then each (object, column) run of rows reaches from above the horizon to below it, and the object's floor
+    line (its bottom row) moves up with distance. Sorting a column's objects by distance j = 0, 1, ... gives
+    the picture directly: with M_j = min(top row of objects 0..j), object j shows on rows [M_j, M_(j-1)), the
+    nearest one down to its floor line; the floor (within range) below that, nothing above M_last.
+    """
+    width, height = rays.width, rays.height
+    n = len(t_in)
+    bounds, run_t, run_label, run_index = rays.run_buffers(n, floor_label, obj_cyl is not None)
+    if n:
+        if n > 1:
+            order = np.argsort(t_in, axis=0, kind="stable")
+            t_sorted = np.take_along_axis(t_in, order, axis=0) if width * n > 4096 else np.sort(t_in, axis=0)
+        else:
+            order = np.zeros((1, width), np.intp)
+            t_sorted = t_in
+        top = rays.rows.below(np.take(cam_z - obj_height, order) / t_sorted)
+        first_top = np.minimum.accumulate(top, axis=0)
+        nearest = t_sorted[0]
+        floor_line = np.where(nearest < _INF, rays.rows.upto(cam_z / nearest), first_top[0])
+        bounds[:, 1 : n + 1] = first_top[::-1].T
+        run_t[:, 1 : n + 1] = t_sorted[::-1].T
+        run_label[:, 1 : n + 1] = np.take(obj_label, order[::-1]).T
+        if run_index is not None:
+            run_index[:, 1 : n + 1] = np.take(obj_cyl, order[::-1]).T
+    else:
+        floor_line = 0
+    bounds[:, n + 1] = floor_line
+    np.maximum(floor_line, floor_row, out=bounds[:, n + 2])
+    counts = (bounds[:, 1:] - bounds[:, :-1]).ravel()
+
+    col_depth = np.repeat(run_t.ravel(), counts).reshape(width, height)
+    np.minimum(col_depth, _floor_profile(rays, cam_z, floor_row), out=col_depth)
+    depth = np.ascontiguousarray(col_depth.T)
+    label = np.ascontiguousarray(np.repeat(run_label.ravel(), counts).reshape(width, height).T)
+    index = None
+    if run_index is not None:
+        index = np.ascontiguousarray(np.repeat(run_index.ravel(), counts).reshape(width, height).T)
+    return depth, label, index
+
+
+def _paint_general(
+    rays, cam_z, max_range, t_in, t_out, obj_height, obj_label, obj_cyl, floor_row, floor_label
+):
+    """Any camera height: some prisms may show their top cap (depth (cam_z - h) / v, varying by row).
+
+    Each (column, object) has a side run [side_top, bottom) at constant depth t_in and a cap run
+    [cap_top, side_top) at depth (cam_z - h) / v; the floor is a cap run with offset cam_z. Cutting each column
+    at all run boundaries gives pieces; in a piece the nearest side run is a constant T and the nearest cap run
+    is O / v for the smallest covering offset O, and each pixel takes min(T, O / v). Exact also where
+    footprints overlap, because each run's depth is that object's own first hit along the ray.
+    """
+    width, height = rays.width, rays.height
+    n = t_in.shape[1]
+    over = cam_z - obj_height
+    t_far = np.where(over > 0.0, np.minimum(t_out, max_range), t_in)
+    missed = t_in == _INF
+    side_top = rays.rows.below(over / t_in)
+    cap_top = rays.rows.below(over / t_far)
+    bottom = rays.rows.upto(cam_z / t_in)
+    # Cap runs: objects first, the floor last.
+    cap_lo = np.empty((width, n + 1))
+    cap_lo[:, :n] = cap_top
+    cap_lo[:, n] = floor_row
+    cap_hi = np.empty((width, n + 1))
+    cap_hi[:, :n] = side_top
+    cap_hi[:, n] = height
+    cap_offset = np.empty((width, n + 1))
+    cap_offset[:, :n] = np.where(missed, _INF, np.maximum(over, 0.0))
+    cap_offset[:, n] = cam_z
+    cap_label = np.append(obj_label, np.int8(floor_label))
+
+    bounds = np.concatenate(
+        (side_top, cap_top, bottom, cap_lo[:, n:], np.zeros((width, 1)), cap_hi[:, n:]), axis=1
+    )
+    bounds.sort(axis=1)
+    starts = bounds[:, :-1, None]
+    counts = (bounds[:, 1:] - bounds[:, :-1]).astype(np.intp).ravel()
+    side_cover = (side_top[:, None, :] <= starts) & (bottom[:, None, :] > starts)
+    side_key = np.where(side_cover, t_in[:, None, :], _INF)
+    side_pick = side_key.argmin(axis=2)
+    side_t = side_key.min(axis=2)
+    cap_cover = (cap_lo[:, None, :] <= starts) & (cap_hi[:, None, :] > starts)
+    cap_key = np.where(cap_cover, cap_offset[:, None, :], _INF)
+    cap_pick = cap_key.argmin(axis=2)
+    cap_o = cap_key.min(axis=2)
+    side_seen = side_t < _INF
+    cap_seen = cap_o < _INF
+
+    px_t = np.repeat(side_t.ravel(), counts).reshape(width, height)
+    px_cap = np.repeat(cap_o.ravel(), counts).reshape(width, height)
+    px_cap *= rays.inv_v
+    use_side = px_t <= px_cap
+    depth = np.ascontiguousarray(np.minimum(px_t, px_cap).T, dtype=np.float32)
+
+    def choose(side_values, cap_values, none):
+        side_run = np.where(side_seen, side_values[side_pick], none)
+        cap_run = np.where(cap_seen, cap_values[cap_pick], none)
+        px_side = np.repeat(side_run.ravel(), counts).reshape(width, height)
+        px_cap_value = np.repeat(cap_run.ravel(), counts).reshape(width, height)
+        return np.ascontiguousarray(np.where(use_side, px_side, px_cap_value).T)
+
+    label = choose(obj_label, cap_label, np.int8(0))
+    index = None
+    if obj_cyl is not None:
+        index = choose(obj_cyl, np.append(obj_cyl, np.int16(-1)), np.int16(-1))
+    return depth, label, index
+
+
+def _cone_block(cone: TargetCone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays: CameraRays, max_range):
+    """Rows and columns of the image that can contain the cone, from its bounding cylinder (scalar maths)."""
+    radius = float(cone.radius)
+    rel_x, rel_y = float(cone.base_xy[0]) - cam_x, float(cone.base_xy[1]) - cam_y
+    forward = rel_x * cos_yaw + rel_y * sin_yaw
+    right = rel_x * sin_yaw - rel_y * cos_yaw
+    if forward <= -radius:
         return 0, 0, 0, 0
-    half = math.asin(cone.radius / dist)
-    centre = math.atan2(side, fwd)  # angle of the cone centre to the right of the optical axis
-    lo, hi = centre - half, centre + half
-    col0 = 0 if lo <= -math.pi / 2 else int(np.searchsorted(u, math.tan(lo)))
-    col1 = width if hi >= math.pi / 2 else int(np.searchsorted(u, math.tan(hi), side="right"))
-    if col1 <= col0:
-        return 0, 0, 0, 0
-    u_max = max(abs(float(u[col0])), abs(float(u[col1 - 1])))
-    t_min = max(dist - cone.radius, 0.0) / math.sqrt(1.0 + u_max * u_max)
-    t_max = min(dist + cone.radius, max_range)
+    dist2 = rel_x * rel_x + rel_y * rel_y
+    if forward <= radius * 1.000001:  # footprint straddles the image plane: take all columns
+        col0, col1 = 0, rays.width
+    else:
+        # Columns whose ray (1, u) in the (forward, right) plane is tangent to the footprint circle solve
+        # (right - u forward)^2 = R^2 (1 + u^2).
+        a = forward * forward - radius * radius
+        half = radius * math.sqrt(max(dist2 - radius * radius, 0.0))
+        u_lo, u_hi = (right * forward - half) / a, (right * forward + half) / a
+        col0, col1 = rays.columns.below_scalar(u_lo), rays.columns.upto_scalar(u_hi)
+        if col1 <= col0:
+            return 0, 0, 0, 0
+    # z-depth of a footprint point = horizontal distance / sqrt(1 + u^2), within [dist - R, dist + R].
+    u_max = max(abs(float(rays.u[col0])), abs(float(rays.u[col1 - 1])))
+    dist = math.sqrt(dist2)
+    t_min = max((dist - radius) / math.sqrt(1.0 + u_max * u_max), _TINY)
     if t_min > max_range:
         return 0, 0, 0, 0
-    over = cam_z - cone.height
-    v_lo = over / (t_max if over > 0 else max(t_min, _TINY))
-    v_hi = cam_z / max(t_min, _TINY)
-    row0 = int(np.searchsorted(v, v_lo))
-    row1 = int(np.searchsorted(v, v_hi, side="right"))
+    t_max = min(dist + radius, max_range)
+    over = cam_z - float(cone.height)
+    row0 = rays.rows.below_scalar(over / (t_max if over > 0 else t_min))
+    row1 = rays.rows.upto_scalar(cam_z / t_min)
     return row0, row1, col0, col1
 
 
-def _paint_cone(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, u, v, dx, dy, dd, max_range, depth, label, index):
-    """Ray-cone intersection in the cone's image block; writes the pixels where the cone is nearest."""
-    row0, row1, col0, col1 = _cone_block(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, u, v, max_range)
+def _paint_cone(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays, dirs, max_range, depth, label, index):
+    """Ray-cone intersection in the cone's image block; writes the pixels where the cone is nearest.
+
+    Surface: horizontal distance to the axis = k (H - z) with k = R / H and 0 <= z <= H. Along a ray
+    (horizontal q0 + t d, height cam_z - v t) that is A t^2 + 2 B t + C = 0 with A = |d|^2 - k^2 v^2,
+    B = q0 . d - k^2 w0 v, C = |q0|^2 - k^2 w0^2 (w0 = H - cam_z). A camera outside the (double) cone has C > 0;
+    then the ray enters the double cone at t = C / (sqrt(B^2 - A C) - B) whatever the sign of A, and that is a
+    hit iff the point lies on the real, lower part (0 <= z <= H). Otherwise (camera inside the upper nappe,
+    i.e. above the apex and near the axis) both roots are tried.
+    """
+    row0, row1, col0, col1 = _cone_block(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays, max_range)
     if row1 <= row0 or col1 <= col0:
         return 0, 0
-    # Surface: horizontal distance to the axis = k (H - z), 0 <= z <= H, with k = R / H. Along the ray
-    # (horizontal q0 + t d, height cam_z - v t) this is A t^2 + 2 B t + C = 0 on the lower nappe.
-    k2 = (cone.radius / cone.height) ** 2
-    q0x, q0y = cam_x - cone.base_xy[0], cam_y - cone.base_xy[1]
-    w0 = cone.height - cam_z
-    vs = v[row0:row1, None]
-    a = dd[col0:col1] - k2 * vs * vs
-    b = (q0x * dx[col0:col1] + q0y * dy[col0:col1]) - (k2 * w0) * vs
+    cone_h = float(cone.height)
+    k2 = (float(cone.radius) / cone_h) ** 2
+    q0x, q0y = cam_x - float(cone.base_xy[0]), cam_y - float(cone.base_xy[1])
+    w0 = cone_h - cam_z
+    vs = rays.v[row0:row1, None]
+    a = rays.dd[col0:col1] - k2 * rays.v2[row0:row1, None]
+    b = np.dot((q0x, q0y), dirs[:, col0:col1]) - (k2 * w0) * vs
     c = q0x * q0x + q0y * q0y - k2 * w0 * w0
-    disc = b * b - a * c
+    disc = b * b
+    disc -= a * c
     real = disc >= 0.0
-    sq = np.sqrt(np.where(real, disc, 0.0))
-    q = -(b + np.copysign(sq, b))  # numerically stable pair of roots q / a and c / q
-    with np.errstate(divide="ignore", invalid="ignore"):
+    np.maximum(disc, 0.0, out=disc)
+    sq = np.sqrt(disc, out=disc)
+    if c > 0.0:
+        den = np.subtract(sq, b, out=sq)
+        real &= den > 0.0
+        t = np.divide(c, np.maximum(den, _TINY, out=den), out=den)
+    else:
+        q = -(b + np.copysign(sq, b))
+        q[q == 0.0] = _TINY
+        a[a == 0.0] = _TINY
         roots = np.stack((q / a, c / q))
-    z = cam_z - vs * roots
-    ok = real & (roots > 0.0) & (roots <= max_range) & (z >= 0.0) & (z <= cone.height)
-    t_cone = np.where(ok, roots, np.inf).min(axis=0)
-    on_cone = t_cone < np.inf
+        roots[(roots <= 0.0) | ~real] = _INF
+        z = cam_z - vs * np.minimum(roots, 1e300)
+        roots[(z < 0.0) | (z > cone_h)] = _INF
+        t = roots.min(axis=0)
+        real = t < _INF
+        t[~real] = 0.0
+    vt = vs * t  # = cam_z - z
+    ok = real & (vt <= cam_z) & (vt >= -w0)
+    if math.hypot(q0x, q0y) + cone.radius > max_range:
+        ok &= t <= max_range
     block = depth[row0:row1, col0:col1]
-    nearest = on_cone & (t_cone < block)
-    block[nearest] = t_cone[nearest]
-    label[row0:row1, col0:col1][nearest] = cone.label
+    nearest = ok & (t < block)
+    np.copyto(block, t, where=nearest, casting="same_kind")
+    np.copyto(label[row0:row1, col0:col1], cone.label, where=nearest, casting="unsafe")
     if index is not None:
-        index[row0:row1, col0:col1][nearest] = -1
-    return int(np.count_nonzero(nearest)), int(np.count_nonzero(on_cone))
+        np.copyto(index[row0:row1, col0:col1], -1, where=nearest, casting="unsafe")
+    return int(np.count_nonzero(nearest)), int(np.count_nonzero(ok))
 
 
 # --- Reference: the same scene in MuJoCo, rendered by mj_multiRay -------------------------------------------
@@ -342,8 +525,12 @@ def prism_scene_mjcf(scene: PrismScene, cone_facets: int = 64) -> tuple[str, np.
     if scene.floor_label is not None:
         geoms.append('<geom type="plane" size="0 0 1"/>')
         labels.append(scene.floor_label)
-    for (x, y), r, h, lab in zip(scene.cyl_xy, scene.cyl_radius, scene.cyl_height, scene.cyl_label, strict=True):
-        geoms.append(f'<geom type="cylinder" size="{_num(r)} {_num(h / 2)}" pos="{_num(x)} {_num(y)} {_num(h / 2)}"/>')
+    for (x, y), r, h, lab in zip(
+        scene.cyl_xy, scene.cyl_radius, scene.cyl_height, scene.cyl_label, strict=True
+    ):
+        geoms.append(
+            f'<geom type="cylinder" size="{_num(r)} {_num(h / 2)}" pos="{_num(x)} {_num(y)} {_num(h / 2)}"/>'
+        )
         labels.append(lab)
     for lo, hi, h, lab in zip(scene.box_min, scene.box_max, scene.box_height, scene.box_label, strict=True):
         centre, half = (lo + hi) / 2, (hi - lo) / 2
@@ -361,7 +548,9 @@ def prism_scene_mjcf(scene: PrismScene, cone_facets: int = 64) -> tuple[str, np.
         asset = f'<asset><mesh name="target_cone" vertex="{vertices}"/></asset>'
         # The compiler re-centres mesh vertices on the mesh's centre of mass and moves the geom to match, so
         # the mesh ends up where its vertices say, relative to the geom's position.
-        geoms.append(f'<geom type="mesh" mesh="target_cone" pos="{_num(cone.base_xy[0])} {_num(cone.base_xy[1])} 0"/>')
+        geoms.append(
+            f'<geom type="mesh" mesh="target_cone" pos="{_num(cone.base_xy[0])} {_num(cone.base_xy[1])} 0"/>'
+        )
         labels.append(cone.label)
     xml = f"<mujoco>{asset}<worldbody>{''.join(geoms)}</worldbody></mujoco>"
     return xml, np.asarray(labels, np.int8)
@@ -371,28 +560,167 @@ def _num(x) -> str:
     return f"{float(x):.17g}"
 
 
-def camera_ray_directions(cam_yaw: float, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def camera_ray_directions(cam_yaw: float, rays: CameraRays) -> np.ndarray:
     """(H*W, 3) world directions of the unnormalised pixel rays, row-major, as mj_multiRay wants them."""
     cos_yaw, sin_yaw = math.cos(cam_yaw), math.sin(cam_yaw)
-    vec = np.empty((len(v), len(u), 3))
-    vec[..., 0] = cos_yaw + sin_yaw * u
-    vec[..., 1] = sin_yaw - cos_yaw * u
-    vec[..., 2] = -v[:, None]
+    vec = np.empty((rays.height, rays.width, 3))
+    vec[..., 0] = cos_yaw + sin_yaw * rays.u
+    vec[..., 1] = sin_yaw - cos_yaw * rays.u
+    vec[..., 2] = -rays.v[:, None]
     return vec.reshape(-1, 3)
 
 
-def render_depth_mujoco(model, data, geom_label: np.ndarray, cam_xyz, cam_yaw: float, u, v, max_range: float):
-    """Reference depth (H, W) float64 (inf = nothing within max_range) and labels, by one mj_multiRay call."""
-    import mujoco
+class MujocoReference:
+    """The same scene compiled to MuJoCo and rendered with one mj_multiRay call per frame: the ground truth
+    the analytic renderer is tested and timed against."""
 
-    vec = camera_ray_directions(cam_yaw, u, v)
-    n = len(vec)
-    geom_id = np.zeros(n, np.int32)
-    dist = np.zeros(n)
-    mujoco.mj_multiRay(
-        model, data, np.asarray(cam_xyz, np.float64), vec.ravel(), None, 1, -1, geom_id, dist, None, n, 1e9
+    def __init__(self, scene: PrismScene, cone_facets: int = 64) -> None:
+        import mujoco
+
+        self._mujoco = mujoco
+        xml, self.geom_label = prism_scene_mjcf(scene, cone_facets)
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self.scene = scene
+        self._n_cyl = len(scene.cyl_xy)
+        self._first_cyl = 0 if scene.floor_label is None else 1
+        mujoco.mj_forward(self.model, self.data)
+
+    def sync(self) -> None:
+        """Copy the scene's current cylinder positions into the model (obstacles move every step)."""
+        ids = slice(self._first_cyl, self._first_cyl + self._n_cyl)
+        self.model.geom_pos[ids, :2] = self.scene.cyl_xy
+        self._mujoco.mj_forward(self.model, self.data)
+
+    def render(self, cam_xyz, cam_yaw: float, rays: CameraRays, max_range: float, vec=None):
+        """Depth (H, W) float64 (inf = nothing within max_range) and labels, by one mj_multiRay call."""
+        if vec is None:
+            vec = camera_ray_directions(cam_yaw, rays)
+        n = len(vec)
+        geom_id = np.empty(n, np.int32)
+        dist = np.empty(n)
+        self._mujoco.mj_multiRay(
+            self.model,
+            self.data,
+            np.asarray(cam_xyz, np.float64),
+            vec.ravel(),
+            None,
+            1,
+            -1,
+            geom_id,
+            dist,
+            None,
+            n,
+            max_range * 10.0,
+        )
+        miss = (geom_id < 0) | (dist > max_range)
+        shape = (rays.height, rays.width)
+        depth = np.where(miss, np.inf, dist).reshape(shape)
+        label = np.where(miss, 0, self.geom_label[np.maximum(geom_id, 0)]).astype(np.int8).reshape(shape)
+        return depth, label
+
+
+# --- Standard scenes and the benchmark --------------------------------------------------------------------
+
+TRAIN_RAYS = dict(width=80, height=48, fx=57.8, fy=57.8, cx=40.0, cy=24.0)
+"""Training depth camera: 48 x 80, colour HFOV 69.4 deg."""
+LIVE_RAYS = dict(width=848, height=480, fx=612.8, fy=612.8, cx=424.0, cy=240.0)
+"""The live stack's 848 x 480 at the same field of view."""
+CAMERA_HEIGHT_M = 0.2
+
+
+def arena_walls(size_x: float, size_y: float, height: float, thickness: float = 0.1):
+    """Four thin walls centred on the border of a size_x x size_y arena centred on the origin: (min, max)."""
+    hx, hy, ht = size_x / 2, size_y / 2, thickness / 2
+    box_min = [(hx - ht, -hy), (-hx - ht, -hy), (-hx, hy - ht), (-hx, -hy - ht)]
+    box_max = [(hx + ht, hy), (-hx + ht, hy), (hx, hy + ht), (hx, -hy + ht)]
+    return np.array(box_min), np.array(box_max)
+
+
+LABEL_FLOOR, LABEL_WALL, LABEL_OBSTACLE, LABEL_TARGET = 1, 2, 3, 4
+
+
+def standard_scene(name: str, rng: np.random.Generator) -> PrismScene:
+    """'dynamic12': 5 x 5 m arena, 12 cylinders r 0.05 h 0.24; 'room': 9.5 x 7 m, 5 pedestrians r 0.2 h 1.7.
+    Both with walls (0.1 m thick), floor and the target cone (r 0.1, h 0.3), placed at random."""
+    if name == "dynamic12":
+        size, n, radius, height, wall_h = (5.0, 5.0), 12, 0.05, 0.24, 0.5
+    elif name == "room":
+        size, n, radius, height, wall_h = (9.5, 7.0), 5, 0.2, 1.7, 2.5
+    else:
+        raise ValueError(f"unknown scene {name!r}")
+    half = np.array(size) / 2 - 0.3
+    box_min, box_max = arena_walls(*size, wall_h)
+    return PrismScene(
+        cyl_xy=rng.uniform(-half, half, (n, 2)),
+        cyl_radius=np.full(n, radius),
+        cyl_height=np.full(n, height),
+        cyl_label=np.full(n, LABEL_OBSTACLE),
+        box_min=box_min,
+        box_max=box_max,
+        box_height=np.full(4, wall_h),
+        box_label=np.full(4, LABEL_WALL),
+        cone=TargetCone(rng.uniform(-half, half), 0.1, 0.3, LABEL_TARGET),
+        floor_label=LABEL_FLOOR,
     )
-    miss = (geom_id < 0) | (dist > max_range)
-    depth = np.where(miss, np.inf, dist).reshape(len(v), len(u))
-    label = np.where(miss, 0, geom_label[np.maximum(geom_id, 0)]).astype(np.int8).reshape(len(v), len(u))
-    return depth, label
+
+
+def random_camera_poses(scene: PrismScene, rng: np.random.Generator, count: int, clearance: float = 0.15):
+    """Camera poses (xyz, yaw) at CAMERA_HEIGHT_M inside the walls, clear of the cylinders."""
+    # Inside the walls as standard_scene orders them: east, west, north, south.
+    lo = np.array((scene.box_max[1][0], scene.box_max[3][1])) + clearance
+    hi = np.array((scene.box_min[0][0], scene.box_min[2][1])) - clearance
+    poses = []
+    while len(poses) < count:
+        xy = rng.uniform(lo, hi)
+        if len(scene.cyl_xy) and np.min(np.hypot(*(scene.cyl_xy - xy).T) - scene.cyl_radius) < clearance:
+            continue
+        poses.append((np.array((xy[0], xy[1], CAMERA_HEIGHT_M)), float(rng.uniform(-math.pi, math.pi))))
+    return poses
+
+
+def _median_ms(render, poses, repeats: int, prepare=None) -> float:
+    """Median wall time of render(cam, yaw, prepared) over repeats frames cycling through poses."""
+    times = []
+    for i in range(repeats):
+        cam, yaw = poses[i % len(poses)]
+        prepared = prepare(cam, yaw) if prepare is not None else None
+        start = time.perf_counter()
+        render(cam, yaw, prepared)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) * 1e3
+
+
+def bench_prism_depth(repeats: int = 300, reference_repeats: int = 60, seed: int = 0) -> dict:
+    """Median ms per frame of render_depth and of mj_multiRay on the same scenes, rays and poses.
+
+    Scenes: dynamic12 and room, each at the training 48 x 80 and the live 848 x 480 (a twentieth of the
+    repeats there). One core, numpy only; the camera pose changes every frame, as in training. The
+    mj_multiRay time is the call alone (ray directions prepared outside the timer), which flatters it.
+    """
+    rng = np.random.default_rng(seed)
+    results = {}
+    for scene_name in ("dynamic12", "room"):
+        scene = standard_scene(scene_name, rng)
+        poses = random_camera_poses(scene, rng, 50)
+        reference = MujocoReference(scene)
+        for res_name, intrinsics, scale in (("48x80", TRAIN_RAYS, 1), ("848x480", LIVE_RAYS, 20)):
+            rays = CameraRays.pinhole(**intrinsics)
+
+            def ours(cam, yaw, _, scene=scene, rays=rays):
+                render_depth(scene, cam, yaw, rays, 8.0)
+
+            def theirs(cam, yaw, vec, reference=reference, rays=rays):
+                reference.render(cam, yaw, rays, 8.0, vec)
+
+            def directions(cam, yaw, rays=rays):
+                return camera_ray_directions(yaw, rays)
+
+            ours_ms = _median_ms(ours, poses, max(repeats // scale, 5))
+            theirs_ms = _median_ms(theirs, poses, max(reference_repeats // scale, 3), directions)
+            results[f"{scene_name}_{res_name}"] = {
+                "prism_ms": ours_ms,
+                "multiray_ms": theirs_ms,
+                "speedup": theirs_ms / ours_ms,
+            }
+    return results

@@ -16,7 +16,7 @@ from typing import Any
 
 MOTION_MODELS = ("static", "brownian", "crossing", "ped_standing", "ped_crossing", "ped_toward")
 ROBOT_STARTS = ("random", "west_end")
-TARGETS = ("random", "east_end")
+TARGETS = ("random", "east_end", "ahead")
 
 
 class ScenarioError(ValueError):
@@ -99,6 +99,11 @@ BUILTIN: dict[str, Scenario] = {
     s.name: s
     for s in [
         _small_arena("empty", 0, "static", "5 x 5 m arena, no obstacles (learning tests, curriculum start)"),
+        dataclasses.replace(
+            _small_arena("easy_ahead", 0, "static", "5 x 5 m, no obstacles, target 0.8-2 m ahead in view (learning test)"),
+            target="ahead",
+            min_start_target_m=0.5,
+        ),
         _small_arena("static4", 4, "static", "5 x 5 m, 4 static cylinders, random target (paper Table 2)"),
         _small_arena("dynamic4", 4, "brownian", "5 x 5 m, 4 Brownian cylinders <= 0.4 m/s (paper Table 4)"),
         _small_arena("dynamic8", 8, "brownian", "5 x 5 m, 8 Brownian cylinders <= 0.4 m/s (paper Table 4)"),

@@ -19,7 +19,9 @@ CFG = SuccessEstimatorConfig()
 CAMERA_TO_EDGE = FOOTPRINT_RADIUS_M - CAMERA_FORWARD_M  # 0.055 m: the camera sits behind the front edge
 
 
-def drive_straight(est: SuccessEstimator, t0: float, t1: float, v: float, w: float = 0.0, dt: float = 0.02) -> float:
+def drive_straight(
+    est: SuccessEstimator, t0: float, t1: float, v: float, w: float = 0.0, dt: float = 0.02
+) -> float:
     """Feed twist odometry at 50 Hz from t0 (exclusive) to t1; returns the last stamp."""
     n = round((t1 - t0) / dt)
     t = t0

@@ -94,6 +94,18 @@ def test_gate_fires_at_the_stop_distance_and_not_1_mm_before(v: float):
     assert result.state.outcome is Outcome.COLLISION_OBSTACLE
 
 
+def test_a_command_that_could_not_stop_in_time_is_held_not_failed():
+    # Cruising at 0.2 m/s (stop distance 0.086 m); the policy asks for 0.55: the next step would be 0.23 m/s,
+    # whose stop distance is 0.0916 m. At 0.09 m the robot can still stop, but not if it speeds up.
+    rig = cruising(0.2, dataclasses.replace(CFG, slowdown_gap_m=None))
+    rig.cmd = (0.55, 0.0)
+    rig.range_m = 0.09
+    result = rig.step()
+    assert result.state is SafetyState.RUNNING and result.command.is_zero
+    assert result.stop_distance_m == pytest.approx(0.06 + 0.2 * 0.08 + 0.04 / 4)
+    assert any("cannot stop" in reason for reason in result.hold_reasons)
+
+
 def test_static_collision_gap_applies_at_rest():
     rig = Rig()
     rig.cmd = (0.0, 0.5)

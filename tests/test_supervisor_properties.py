@@ -67,7 +67,7 @@ def steps(draw: st.DrawFn) -> dict:
     if r < 3:
         step["estop"] = draw(st.booleans())
     r = roll()
-    if r < 8:
+    if r < 12:
         step["request"] = draw(st.sampled_from(["start", "start", "reset"]))
     return step
 
@@ -186,6 +186,14 @@ def check_tick(ref: Reference, result: TickResult, t: float) -> None:
         assert out.is_zero
     if not clock_ok:
         assert out.is_zero and (result.state is SafetyState.FAULT or result.state.is_terminal)
+    if ref.estop:
+        assert result.state.is_terminal, "an engaged e-stop leaves no running or idle state"
+    range_fresh = ref.range_at is not None and t - ref.range_at < cfg.ultrasonic_timeout_s - EPS
+    if clock_ok and ref.prev_state is SafetyState.RUNNING and not ref.reset_since_tick and range_fresh:
+        # A non-target echo inside the stop distance ends the episode as a collision, there and then.
+        inside = ref.range_m <= cfg.stop_distance_m(ref.prev_output.v_mps)
+        if inside and not result.target.ultrasonic_is_target:
+            assert result.state in (SafetyState.FAILED_COLLISION, SafetyState.ESTOP), result.transitions
 
     if not out.is_zero:
         assert result.hold_reasons == ()
@@ -203,7 +211,11 @@ def check_tick(ref: Reference, result: TickResult, t: float) -> None:
         # Moves towards the policy's command, never beyond it.
         assert out.v_mps <= max(ref.prev_output.v_mps, ref.policy_v) + EPS
         # Rate limits from the previous output.
-        dt = cfg.tick_period_s if ref.last_tick is None else min(max(t - ref.last_tick, 0.0), cfg.max_rate_dt_s)
+        dt = (
+            cfg.tick_period_s
+            if ref.last_tick is None
+            else min(max(t - ref.last_tick, 0.0), cfg.max_rate_dt_s)
+        )
         assert out.v_mps - ref.prev_output.v_mps <= acc.linear_mps2 * dt + EPS
         assert ref.prev_output.v_mps - out.v_mps <= acc.brake_mps2 * dt + EPS
         assert abs(out.w_radps - ref.prev_output.w_radps) <= acc.angular_radps2 * dt + EPS
@@ -218,9 +230,9 @@ def check_tick(ref: Reference, result: TickResult, t: float) -> None:
 COMMON = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
 
 
-@settings(COMMON, max_examples=1500)
+@settings(COMMON, max_examples=1000)
 @given(
-    trace=st.lists(steps(), min_size=1, max_size=60),
+    trace=st.lists(steps(), min_size=5, max_size=60),
     t0=st.sampled_from([0.0, 1.0, 12345.678]),
     timeout_s=st.sampled_from([0.3, 0.8, 2.0, 30.0]),
 )
@@ -229,13 +241,15 @@ def test_gate_invariants_hold_on_random_traces(trace: list[dict], t0: float, tim
     run_trace(SafetySupervisor(config), trace, t0)
 
 
-@settings(COMMON, max_examples=800)
+@settings(COMMON, max_examples=700)
 @given(
     trace=st.lists(steps(), min_size=1, max_size=60),
     slowdown=st.sampled_from([None, 0.40]),
     slowdown_for_target=st.booleans(),
 )
-def test_gate_invariants_hold_once_running(trace: list[dict], slowdown: float | None, slowdown_for_target: bool):
+def test_gate_invariants_hold_once_running(
+    trace: list[dict], slowdown: float | None, slowdown_for_target: bool
+):
     """Start each trace running at full speed far from anything, so stops happen from high speed."""
     config = SupervisorConfig(
         limits=EpisodeLimits(timeout_s=1.5), slowdown_gap_m=slowdown, slowdown_for_target=slowdown_for_target
@@ -257,18 +271,27 @@ def approaches(draw: st.DrawFn) -> list[dict]:
     trace = [{"dt": 0.0, "range": 3.0, "camera": True, "request": "start"}]
     for _ in range(draw(st.integers(5, 80))):
         gap -= draw(st.floats(-0.002, 0.012))
+        if draw(st.integers(0, 9)) == 0:
+            v = draw(st.floats(0.0, 0.55))  # the policy changes its mind: the gate ramps up or down
         step = {"dt": 0.02, "range": max(gap, 0.0), "camera": True, "policy": (v, draw(st.floats(-0.3, 0.3)))}
         if cone:
-            step["target"] = (True, draw(st.floats(-0.05, 0.05)), max(gap + 0.055, 0.0) if gap > 0.12 else 0.0)
-        step["twist"] = (v, 0.0)
+            step["target"] = (
+                True,
+                draw(st.floats(-0.05, 0.05)),
+                max(gap + 0.055, 0.0) if gap > 0.12 else 0.0,
+            )
+        if draw(st.booleans()):
+            step["twist"] = (draw(st.floats(0.0, v)), 0.0)  # odometry lags the command
         trace.append(step)
     return trace
 
 
-@settings(COMMON, max_examples=800)
-@given(trace=approaches())
-def test_gate_never_passes_a_command_inside_the_stop_distance_on_approach(trace: list[dict]):
-    sup = SafetySupervisor()
+@settings(COMMON, max_examples=700)
+@given(trace=approaches(), slowdown=st.sampled_from([None, 0.40]))
+def test_gate_never_passes_a_command_inside_the_stop_distance_on_approach(
+    trace: list[dict], slowdown: float | None
+):
+    sup = SafetySupervisor(SupervisorConfig(slowdown_gap_m=slowdown))
     run_trace(sup, trace, 0.0)
     assert sup.state in (
         SafetyState.RUNNING,

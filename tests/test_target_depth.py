@@ -32,7 +32,9 @@ def test_nan_and_beyond_max_z_are_not_depth():
     depth = _depth(value=1.5)
     depth[20:25, 35:45] = np.nan
     depth[25:30, 35:40] = 50.0
-    assert target_depth_from_box(depth, (35, 20, 45, 30), centre_fraction=1.0, max_z=10.0) == pytest.approx(1.5)
+    assert target_depth_from_box(depth, (35, 20, 45, 30), centre_fraction=1.0, max_z=10.0) == pytest.approx(
+        1.5
+    )
 
 
 @pytest.mark.parametrize("fill", [0.0, 0.05, np.nan, 99.0])
@@ -46,7 +48,7 @@ def test_min_z_default_is_the_d435s():
     assert target_depth_from_box(depth, (10, 10, 30, 30)) is None
     depth[:] = 0.18
     assert target_depth_from_box(depth, (10, 10, 30, 30)) == pytest.approx(0.18)
-    assert D435_MIN_Z_M == pytest.approx(0.17)
+    assert pytest.approx(0.17) == D435_MIN_Z_M
 
 
 def test_median_is_robust_to_a_minority_of_outliers():
@@ -80,7 +82,10 @@ def test_even_count_median_is_the_mean_of_the_middle_pair():
 def test_large_region_uses_the_same_median():
     rng = np.random.default_rng(1)
     depth = rng.uniform(0.5, 5.0, (480, 640)).astype(np.float32)
-    for box in [(100, 100, 400, 400), (100, 100, 401, 400)]:  # odd and even counts above the sort/partition cut
+    for box in [
+        (100, 100, 400, 400),
+        (100, 100, 401, 400),
+    ]:  # odd and even counts above the sort/partition cut
         x0, y0, x1, y1 = box
         expected = float(np.median(depth[y0:y1, x0:x1]))
         assert target_depth_from_box(depth, box, centre_fraction=1.0, max_z=10.0) == pytest.approx(expected)

@@ -74,8 +74,12 @@ def synthetic_scene(
     img[horizon:] = (120, 120, 124)  # floor
     img[horizon:] *= np.linspace(0.85, 1.1, height - horizon, dtype=np.float32)[:, None, None]
     # A dark grey cylinder and a white door as colourless clutter.
-    cv2.rectangle(img, (int(0.05 * width), int(0.2 * height)), (int(0.1 * width), int(0.8 * height)), (60, 60, 62), -1)
-    cv2.rectangle(img, (int(0.85 * width), int(0.05 * height)), (int(0.95 * width), horizon), (245, 245, 245), -1)
+    cv2.rectangle(
+        img, (int(0.05 * width), int(0.2 * height)), (int(0.1 * width), int(0.8 * height)), (60, 60, 62), -1
+    )
+    cv2.rectangle(
+        img, (int(0.85 * width), int(0.05 * height)), (int(0.95 * width), horizon), (245, 245, 245), -1
+    )
 
     cells_taken: set[tuple[int, int]] = set()
     box_drawn = visible = None
@@ -111,7 +115,9 @@ def synthetic_scene(
         _paint_distractor(img, name, row, col, rng)
 
     if illumination_gradient:
-        img *= np.linspace(1 - illumination_gradient, 1 + illumination_gradient, width, dtype=np.float32)[None, :, None]
+        img *= np.linspace(1 - illumination_gradient, 1 + illumination_gradient, width, dtype=np.float32)[
+            None, :, None
+        ]
     img *= brightness
     if noise_sigma:
         img += rng.normal(0.0, noise_sigma, img.shape).astype(np.float32)
@@ -143,7 +149,9 @@ def _paint_distractor(img: np.ndarray, name: str, row: int, col: int, rng: np.ra
         w = half if name == "box" else 0.8 * size
         cv2.rectangle(img, (int(cx - w), int(cy - half)), (int(cx + w), int(cy + half)), colour, -1)
     elif name in ("red_triangle", "yellow_triangle"):
-        pts = np.array([[cx - 0.6 * half, cy + half], [cx + 0.6 * half, cy + half], [cx, cy - half]], np.int32)
+        pts = np.array(
+            [[cx - 0.6 * half, cy + half], [cx + 0.6 * half, cy + half], [cx, cy - half]], np.int32
+        )
         cv2.fillPoly(img, [pts], colour)
     elif name == "skin_blob":
         cv2.ellipse(img, (int(cx), int(cy)), (int(0.7 * half), int(half)), 0, 0, 360, colour, -1)
@@ -200,13 +208,20 @@ def bench_cone_detector(
     with _opencv_threads(threads):
         times = _time_ms(lambda: detector.detect(scene.rgb), repeats, warmup)
         n_found = len(detector.detect(scene.rgb))
-    return {"width": float(width), "height": float(height), "threads": float(threads), "detections": float(n_found)} | (
-        _summary("", times)
-    )
+    return {
+        "width": float(width),
+        "height": float(height),
+        "threads": float(threads),
+        "detections": float(n_found),
+    } | (_summary("", times))
 
 
 def synthetic_yolo_output(
-    rng: np.random.Generator, num_classes: int = 80, candidates: int = 8400, input_size: int = 640, objects: int = 5
+    rng: np.random.Generator,
+    num_classes: int = 80,
+    candidates: int = 8400,
+    input_size: int = 640,
+    objects: int = 5,
 ) -> np.ndarray:
     """A 1 x (4 + nc) x N output shaped like a real model's: low scores everywhere, clusters on a few objects."""
     out = np.zeros((1, 4 + num_classes, candidates), np.float32)
@@ -258,7 +273,10 @@ def bench_yolo_processing(
             if i >= warmup:
                 for key in timings:
                     timings[key].append(detector.last_timing_ms[key])
-    result |= {"input_width": float(detector.input_size_wh[0]), "input_height": float(detector.input_size_wh[1])}
+    result |= {
+        "input_width": float(detector.input_size_wh[0]),
+        "input_height": float(detector.input_size_wh[1]),
+    }
     for key, values in timings.items():
         result |= _summary(key.removesuffix("ms"), np.asarray(values))
     return result

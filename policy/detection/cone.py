@@ -59,6 +59,9 @@ class ConeDetectorConfig:
     """Straight flanks: how far the hull's width at mid-height exceeds the mean of its widths at 10 % and 90 %
     height, over the latter. A cone ~0, a ball with its lower half hidden (a dome) ~0.15. A pixel-quantisation
     allowance of 1.5 px is added, so tiny blobs are not rejected for rounding."""
+    tip_rows: int = 6
+    """How many rows above a cone's blob its box may grow into the unblurred colour mask: the blur and the
+    opening erase the 1-2 px wide tip (3 px of a 25 px cone at 5 m in MuJoCo frames); 0 disables."""
     min_score: float = 0.0
     max_candidates: int = 24
     """Only the largest colour blobs get the shape checks, which bounds the time on cluttered frames."""
@@ -95,10 +98,14 @@ class ConeDetector:
         """(loose, core) masks (uint8 0/255): cone-ish colour including overexposed orange, and strict orange."""
         c = self.config
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(f"expected an H x W x 3 uint8 RGB image, got shape {rgb.shape} dtype {rgb.dtype}")
+            raise ValueError(
+                f"expected an H x W x 3 uint8 RGB image, got shape {rgb.shape} dtype {rgb.dtype}"
+            )
         src = cv2.blur(rgb, (c.blur_ksize, c.blur_ksize)) if c.blur_ksize > 1 else rgb
         hsv = cv2.cvtColor(src, cv2.COLOR_RGB2HSV)
-        loose = cv2.morphologyEx(cv2.inRange(hsv, self._lower, self._upper_loose), cv2.MORPH_OPEN, self._kernel)
+        loose = cv2.morphologyEx(
+            cv2.inRange(hsv, self._lower, self._upper_loose), cv2.MORPH_OPEN, self._kernel
+        )
         core = cv2.inRange(hsv, self._lower, self._upper_core)
         return loose, core
 
@@ -125,15 +132,19 @@ class ConeDetector:
         """
         c = self.config
         loose, core = self.colour_masks(rgb)
+        image_width = rgb.shape[1]
         # Contours rather than connected-component labelling: 10x cheaper on a full frame, and a filled
         # external contour also closes specular holes inside the cone.
         contours, _ = cv2.findContours(loose, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         rects = [cv2.boundingRect(cnt) for cnt in contours]
         biggest = sorted(
-            (i for i, r in enumerate(rects) if r[2] * r[3] >= c.min_part_area_px), key=lambda i: -rects[i][2] * rects[i][3]
+            (i for i, r in enumerate(rects) if r[2] * r[3] >= c.min_part_area_px),
+            key=lambda i: -rects[i][2] * rects[i][3],
         )[: c.max_candidates]
         pieces = [_piece(contours[i], rects[i], core) for i in biggest]
-        pieces = [p for p in pieces if p.area >= c.min_part_area_px and p.core_fraction >= c.min_core_fraction]
+        pieces = [
+            p for p in pieces if p.area >= c.min_part_area_px and p.core_fraction >= c.min_core_fraction
+        ]
         pieces.sort(key=lambda p: -p.area)
         used: set[int] = set()
         out: list[tuple[tuple[float, float, float, float], ShapeReport]] = []
@@ -141,12 +152,13 @@ class ConeDetector:
             if base in used:
                 continue
             group = self._stack_above(base, pieces, used)
-            box, report = self._judge([pieces[i] for i in group])
+            box, report = self._judge([pieces[i] for i in group], image_width)
             if not report.accepted and len(group) > 1:
                 group = [base]
-                box, report = self._judge([pieces[base]])
+                box, report = self._judge([pieces[base]], image_width)
             if report.accepted:
                 used.update(group)
+                box = self._extend_tip(rgb, loose, box)
             out.append((box, report))
         return out
 
@@ -179,7 +191,39 @@ class ConeDetector:
             group.append(best)
             top = pieces[best]
 
-    def _judge(self, group: list[_Piece]) -> tuple[tuple[float, float, float, float], ShapeReport]:
+    def _extend_tip(
+        self, rgb: np.ndarray, loose: np.ndarray, box: tuple[float, float, float, float]
+    ) -> tuple[float, float, float, float]:
+        """The box with its top moved up over the thin tip that blur and opening took off the mask.
+
+        Walks up from the box's top row through the colour mask of the unblurred pixels, one row at a time,
+        while a row has pixels touching (8-connected) those of the row below and is no wider than it: a tip
+        narrows, so an orange thing standing above the cone cannot pull the box up.
+        """
+        rows = self.config.tip_rows
+        x0, y0, x1, _y1 = (int(v) for v in box)
+        if rows <= 0 or y0 <= 0:
+            return box
+        top = max(0, y0 - rows)
+        hsv = cv2.cvtColor(np.ascontiguousarray(rgb[top:y0, x0:x1]), cv2.COLOR_RGB2HSV)
+        raw = cv2.inRange(hsv, self._lower, self._upper_loose) > 0
+        below = loose[y0, x0:x1] > 0
+        new_top = y0
+        for r in range(raw.shape[0] - 1, -1, -1):
+            reach = below.copy()
+            reach[1:] |= below[:-1]
+            reach[:-1] |= below[1:]
+            row = raw[r] & reach
+            count = int(np.count_nonzero(row))
+            if count == 0 or count > np.count_nonzero(below):
+                break
+            below = row
+            new_top = top + r
+        return (box[0], float(new_top), box[2], box[3])
+
+    def _judge(
+        self, group: list[_Piece], image_width: int
+    ) -> tuple[tuple[float, float, float, float], ShapeReport]:
         c = self.config
         x0 = min(p.x0 for p in group)
         y0 = min(p.y0 for p in group)
@@ -191,16 +235,29 @@ class ConeDetector:
             return box, _REJECT
         points = group[0].contour if len(group) == 1 else np.concatenate([p.contour for p in group])
         hull = cv2.convexHull(points) - np.array([x0, y0], np.int32)
-        return box, measure_shape(hull, x1 - x0, y1 - y0, mask_area, c)
+        return box, measure_shape(
+            hull, x1 - x0, y1 - y0, mask_area, c, cut_left=x0 <= 0, cut_right=x1 >= image_width
+        )
 
 
 _REJECT = ShapeReport(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
 
 
 def measure_shape(
-    hull: np.ndarray, width: int, height: int, mask_area: int, config: ConeDetectorConfig
+    hull: np.ndarray,
+    width: int,
+    height: int,
+    mask_area: int,
+    config: ConeDetectorConfig,
+    cut_left: bool = False,
+    cut_right: bool = False,
 ) -> ShapeReport:
-    """Shape checks on a candidate's convex hull (points relative to its box of `width` x `height`)."""
+    """Shape checks on a candidate's convex hull (points relative to its box of `width` x `height`).
+
+    `cut_left` / `cut_right`: the blob touches that edge of the image, so its outline there is the frame's
+    edge, not a flank; straightness is then judged on the other flank alone (a near cone at the side of the
+    view), and not at all when both sides are cut.
+    """
     c = config
     h, w = height, width
     filled = np.zeros((h, w), np.uint8)
@@ -215,7 +272,10 @@ def measure_shape(
     solidity = mask_area / hull_area if hull_area > 0 else 0.0
     aspect = h / w
     width_top, width_mid, width_bottom = (_band_mean(widths, f) for f in (0.1, 0.5, 0.9))
-    bulge = (width_mid - 0.5 * (width_top + width_bottom)) / max(width_bottom, 1.0)
+    if cut_left or cut_right:
+        bulge = 2.0 * _free_flank_bulge(filled, cut_left, cut_right) / max(width_bottom, 1.0)
+    else:
+        bulge = (width_mid - 0.5 * (width_top + width_bottom)) / max(width_bottom, 1.0)
     max_bulge = c.max_bulge + 1.5 / max(width_bottom, 1.0)
     accepted = (
         taper <= c.max_taper
@@ -240,6 +300,24 @@ def measure_shape(
         score=float(np.clip(score, 0.0, 1.0)) if accepted else 0.0,
         accepted=bool(accepted),
     )
+
+
+def _free_flank_bulge(filled: np.ndarray, cut_left: bool, cut_right: bool) -> float:
+    """How far the uncut flank bows outwards at mid-height, in pixels (0 when both sides are cut)."""
+    if cut_left and cut_right:
+        return 0.0
+    rows = filled.any(axis=1)
+    if cut_left:  # the right flank is the free one: its x grows outwards
+        edge = filled.shape[1] - np.argmax(filled[:, ::-1], axis=1).astype(np.float64)
+        sign = 1.0
+    else:
+        edge = np.argmax(filled, axis=1).astype(np.float64)
+        sign = -1.0
+    edge = edge[rows]
+    if edge.size == 0:
+        return 0.0
+    top, mid, bottom = (_band_mean(edge, f) for f in (0.1, 0.5, 0.9))
+    return sign * (mid - 0.5 * (top + bottom))
 
 
 def _band_mean(widths: np.ndarray, fraction: float) -> float:

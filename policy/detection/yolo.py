@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import ast
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -53,7 +53,11 @@ def letterbox(
     h, w = image.shape[:2]
     ratio = min(in_w / w, in_h / h)
     new_w, new_h = int(round(w * ratio)), int(round(h * ratio))
-    resized = image if (new_w, new_h) == (w, h) else cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+    resized = (
+        image
+        if (new_w, new_h) == (w, h)
+        else cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+    )
     left = int(round((in_w - new_w) / 2 - 0.1))
     top = int(round((in_h - new_h) / 2 - 0.1))
     right = in_w - new_w - left
@@ -83,7 +87,9 @@ def check_output_layout(shape: Sequence[int | str | None], num_classes: int | No
         raise ValueError(f"output batch is {batch} (shape {dims}); expected {ULTRALYTICS_LAYOUT}")
     if not isinstance(channels, int):
         if num_classes is None:
-            raise ValueError(f"output channel count is not fixed (shape {dims}); expected {ULTRALYTICS_LAYOUT}")
+            raise ValueError(
+                f"output channel count is not fixed (shape {dims}); expected {ULTRALYTICS_LAYOUT}"
+            )
         return num_classes
     if num_classes is not None:
         if channels == 4 + num_classes:
@@ -284,8 +290,12 @@ class YoloOnnxDetector:
         self.info = info
         task = info.metadata.get("task")
         if task is not None and task != "detect":
-            raise YoloModelError(f"{self.model_path}: Ultralytics task is '{task}'; expected a 'detect' model")
-        names = list(class_names) if class_names is not None else parse_class_names(info.metadata.get("names"))
+            raise YoloModelError(
+                f"{self.model_path}: Ultralytics task is '{task}'; expected a 'detect' model"
+            )
+        names = (
+            list(class_names) if class_names is not None else parse_class_names(info.metadata.get("names"))
+        )
         try:
             num_classes = check_output_layout(info.output_shape, None if names is None else len(names))
         except ValueError as exc:
@@ -301,7 +311,9 @@ class YoloOnnxDetector:
     def _input_size(self, info: ModelInfo) -> tuple[int, int]:
         shape = info.input_shape
         if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != 3):
-            raise YoloModelError(f"{self.model_path}: input shape {shape}; expected 1 x 3 x H x W (RGB, NCHW)")
+            raise YoloModelError(
+                f"{self.model_path}: input shape {shape}; expected 1 x 3 x H x W (RGB, NCHW)"
+            )
         if isinstance(shape[2], int) and isinstance(shape[3], int):
             return (shape[3], shape[2])
         imgsz = info.metadata.get("imgsz")
@@ -320,7 +332,9 @@ class YoloOnnxDetector:
         for c in target_classes:
             if isinstance(c, str):
                 if c not in self.class_names:
-                    raise ValueError(f"{self.model_path}: class '{c}' not among the model's classes {self.class_names}")
+                    raise ValueError(
+                        f"{self.model_path}: class '{c}' not among the model's classes {self.class_names}"
+                    )
                 ids.append(self.class_names.index(c))
             else:
                 if not 0 <= int(c) < self.num_classes:
@@ -328,7 +342,8 @@ class YoloOnnxDetector:
                 ids.append(int(c))
         return ids
 
-    def _open_runtime(self, num_threads: int | None):  # -> Callable[[np.ndarray], np.ndarray]
+    def _open_runtime(self, num_threads: int | None) -> Callable[[np.ndarray], np.ndarray]:
+        """A function from input tensor to raw output, on the chosen runtime."""
         path = str(self.model_path)
         if self.backend == "onnxruntime":
             import onnxruntime as ort
@@ -340,7 +355,9 @@ class YoloOnnxDetector:
             try:
                 session = ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
             except Exception as exc:
-                raise YoloModelError(f"{path}: onnxruntime cannot load it ({type(exc).__name__}: {exc})") from exc
+                raise YoloModelError(
+                    f"{path}: onnxruntime cannot load it ({type(exc).__name__}: {exc})"
+                ) from exc
             in_name, out_name = self.info.input_name, self.info.output_name
             return lambda tensor: session.run([out_name], {in_name: tensor})[0]
         if self.backend == "opencv":
@@ -376,7 +393,13 @@ class YoloOnnxDetector:
         except ValueError as exc:
             raise YoloModelError(f"{self.model_path}: output '{self.info.output_name}': {exc}") from exc
         boxes, scores, classes = postprocess(
-            output, lb, (width, height), self.conf_threshold, self.iou_threshold, self.class_ids, self.max_detections
+            output,
+            lb,
+            (width, height),
+            self.conf_threshold,
+            self.iou_threshold,
+            self.class_ids,
+            self.max_detections,
         )
         dets = [
             Detection.from_box(box, width, height, int(cid), self.class_names[int(cid)], float(score))

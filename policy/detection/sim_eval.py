@@ -1,0 +1,791 @@
+"""The cone detector on MuJoCo-rendered frames, against ground truth and against the training-time emulation.
+
+Frames come from the real simulator (`sim.env.CrowdNavEnv` and its `World`): for each scenario and seed the
+episode's layout is drawn, then the robot is placed directly so the target sits at a chosen distance and bearing
+inside the field of view, under a chosen lighting scale. Three kinds of frame:
+
+- clear: the camera looks at the target from a spot with a free line of sight (what it sees is measured anyway);
+- occluded: an obstacle or pedestrian of the layout is moved onto the line of sight, offset sideways so it
+  hides part of the cone (from a sliver to all of it);
+- empty: the target is outside the field of view, often with an obstacle or pedestrian in it, for precision.
+
+Ground truth is the box of the target's *visible* pixels, from rays cast through every RGB pixel near the cone
+from the rendered camera itself (so it lines up with the image exactly), and the visible fraction is visible
+target pixels over the target's pixels with nothing else in the scene. The detector's target depth is read as on
+the robot: `target_depth_from_box` on depth aligned to colour, through the D435 error model; the truth is the
+cone surface's z-depth at the detector box's centre.
+
+The same frames also go through `sim.detection_emulation.emulate_detection` exactly as `CrowdNavEnv` calls it in
+training (80 x 48 depth camera, visible fraction from its label map, depth through
+`full_resolution_target_depth`), so the two can be compared bin by bin: detection rate, box centre, depth, and
+the observation features (u, v, w, h) the policy gets.
+
+The summary is a plain dict of numbers (JSON-able) plus plain text table lines, for `sanav bench detection`.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+
+import mujoco
+import numpy as np
+
+from policy.detection.base import Detection, Detector, box_iou
+from policy.detection.cone import ConeDetector
+from policy.detection.target_depth import target_depth_from_box
+from robot.platform import CAMERA_FORWARD_M, FOOTPRINT_RADIUS_M
+from sim.d435 import D435Config, apply_depth_model
+from sim.detection_emulation import (
+    EmulatedDetection,
+    emulate_detection,
+    full_resolution_target_depth,
+    project_target_box,
+)
+from sim.env import CrowdNavEnv
+from sim.layout import TARGET_BASE_RADIUS_M
+from sim.world import LABEL_TARGET, World
+
+DEFAULT_SCENARIOS = ("static4", "dynamic12", "crossing8", "room_crossing", "room_toward")
+DISTANCE_EDGES_M = (0.3, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+VISIBILITY_EDGES = (0.0, 0.25, 0.5, 0.75, 1.0001)
+LIGHT_SCALES = (0.4, 0.7, 1.0, 1.3, 1.6)
+NEAR_RANGE_M = 4.0
+"""The issue's recall target holds for a target within this distance and more than half visible."""
+MOSTLY_VISIBLE = 0.5
+RECALL_TARGET = 0.95
+PRECISION_TARGET = 0.98
+
+
+@dataclass(frozen=True)
+class SimEvalConfig:
+    """Which frames to render. The full set takes about 1-2 minutes on one core; `quick()` about 10 s."""
+
+    scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    distance_edges_m: tuple[float, ...] = DISTANCE_EDGES_M
+    clear_per_bin: int = 2
+    """Clear frames per distance bin, per scenario and seed."""
+    occluded_per_seed: int = 6
+    empty_per_seed: int = 4
+    light_scales: tuple[float, ...] = LIGHT_SCALES
+    width: int = 640
+    height: int = 480
+    iou_threshold: float = 0.5
+    max_bearing_fraction: float = 0.85
+    """Bearings are drawn within this fraction of the half HFOV, so the cone is (mostly) inside the frame."""
+    rng_seed: int = 7
+
+    @classmethod
+    def quick(cls) -> SimEvalConfig:
+        """A small fixed set for tests: every scenario, one seed, each distance bin once."""
+        return cls(seeds=(0,), clear_per_bin=1, occluded_per_seed=2, empty_per_seed=2)
+
+
+@dataclass
+class FrameRecord:
+    """Everything measured on one frame (boxes in RGB pixels, xyxy)."""
+
+    scenario: str
+    seed: int
+    kind: str
+    """'clear', 'occluded' or 'empty'."""
+    distance_m: float
+    bearing_deg: float
+    light_scale: float
+    visible_fraction: float
+    gt_box: tuple[float, float, float, float] | None
+    robot_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Base (x, y, yaw) the frame was taken from; with `occluder` it reproduces the frame."""
+    occluder: tuple[int, float, float] | None = None
+    """(obstacle index, x, y) of the obstacle moved onto the line of sight, for occluded frames."""
+    detections: list[tuple[tuple[float, float, float, float], float]] = field(default_factory=list)
+    matched_iou: float | None = None
+    """IoU of the detection matched to the ground truth (None: no match at the IoU threshold)."""
+    matched_box: tuple[float, float, float, float] | None = None
+    false_positives: int = 0
+    detector_depth_m: float | None = None
+    true_depth_m: float | None = None
+    detector_features: tuple[float, float, float, float] | None = None
+    """(u, v, w, h) of the matched detection, as the policy would get them on the robot."""
+    emulated_detected: bool = False
+    emulated_visible_fraction: float = 0.0
+    emulated_box_rgb: tuple[float, float, float, float] | None = None
+    """The emulated box mapped from the training depth camera's pixels into the RGB image's."""
+    emulated_depth_m: float | None = None
+    emulated_true_depth_m: float | None = None
+    emulated_features: tuple[float, float, float, float] | None = None
+
+    @property
+    def detected(self) -> bool:
+        return self.matched_iou is not None
+
+
+# -- frame generation ---------------------------------------------------------------------------------------
+
+
+@contextmanager
+def lighting(model: mujoco.MjModel, scale: float) -> Iterator[None]:
+    """Scale every light's diffuse and ambient colour and the headlight's, restoring them afterwards."""
+    saved = (
+        model.light_diffuse.copy(),
+        model.light_ambient.copy(),
+        model.vis.headlight.ambient.copy(),
+        model.vis.headlight.diffuse.copy(),
+    )
+    try:
+        model.light_diffuse[:] = saved[0] * scale
+        model.light_ambient[:] = saved[1] * scale
+        model.vis.headlight.ambient[:] = saved[2] * scale
+        model.vis.headlight.diffuse[:] = saved[3] * scale
+        yield
+    finally:
+        model.light_diffuse[:] = saved[0]
+        model.light_ambient[:] = saved[1]
+        model.vis.headlight.ambient[:] = saved[2]
+        model.vis.headlight.diffuse[:] = saved[3]
+
+
+def cast_pixels(
+    world: World,
+    camera: D435Config,
+    window: tuple[int, int, int, int],
+    groups: tuple[int, ...] = (0, 1, 2, 3),
+) -> tuple[np.ndarray, np.ndarray]:
+    """Clean z-depth (inf = no hit) and label map of the pixels `window` = (col0, row0, col1, row1) of `camera`.
+
+    The rays start at the rendered camera ('d435' in the MJCF) with its orientation, so they hit what the RGB
+    image shows pixel for pixel; `World.raycast_depth` uses the depth camera's pose, 13 mm behind it.
+    """
+    col0, row0, col1, row1 = window
+    cam_id = world.model.camera("d435").id
+    origin = world.data.cam_xpos[cam_id].copy()
+    rot = world.data.cam_xmat[cam_id].reshape(3, 3)
+    u = (np.arange(col0, col1) + 0.5 - camera.cx) / camera.fx
+    v = (np.arange(row0, row1) + 0.5 - camera.cy) / camera.fy
+    uu, vv = np.meshgrid(u, v)
+    # MuJoCo cameras look along -z with y up; (u, -v, -1) has unit length along the optical axis, so the
+    # ray distance is z-depth.
+    local = np.stack([uu, -vv, -np.ones_like(uu)], -1).reshape(-1, 3)
+    dirs = local @ rot.T
+    n = len(dirs)
+    geomid = np.zeros(n, np.int32)
+    dist = np.zeros(n)
+    group = np.zeros(6, np.uint8)
+    group[list(groups)] = 1
+    mujoco.mj_multiRay(
+        world.model, world.data, origin, dirs.ravel(), group, 1, world.robot_body, geomid, dist, None, n,
+        camera.max_z_m * 2.0,
+    )
+    hit = geomid >= 0
+    shape = (row1 - row0, col1 - col0)
+    depth = np.where(hit & (dist >= 0), dist, np.inf).reshape(shape)
+    label = np.where(hit, world.geom_label[np.maximum(geomid, 0)], 0).astype(np.int8).reshape(shape)
+    return depth, label
+
+
+def ground_truth(world: World, camera: D435Config) -> tuple[tuple[float, float, float, float] | None, float]:
+    """Box of the target's visible pixels (None when none is visible) and its visible fraction."""
+    cam_xyz, cam_yaw = world.camera_pose()
+    rough = project_target_box(world.target_xy, cam_xyz, cam_yaw, camera)
+    if rough is None:
+        return None, 0.0
+    x0, y0, x1, y1 = rough
+    margin_x = 0.1 * (x1 - x0) + 3
+    margin_y = 0.1 * (y1 - y0) + 3
+    window = (
+        max(int(x0 - margin_x), 0),
+        max(int(y0 - margin_y), 0),
+        min(int(math.ceil(x1 + margin_x)), camera.width),
+        min(int(math.ceil(y1 + margin_y)), camera.height),
+    )
+    _, label = cast_pixels(world, camera, window)
+    _, alone = cast_pixels(world, camera, window, groups=(3,))
+    visible = label == LABEL_TARGET
+    n_alone = int(np.count_nonzero(alone == LABEL_TARGET))
+    n_visible = int(np.count_nonzero(visible))
+    if n_visible == 0:
+        return None, 0.0
+    rows = np.flatnonzero(visible.any(axis=1))
+    cols = np.flatnonzero(visible.any(axis=0))
+    box = (
+        float(window[0] + cols[0]),
+        float(window[1] + rows[0]),
+        float(window[0] + cols[-1] + 1),
+        float(window[1] + rows[-1] + 1),
+    )
+    return box, n_visible / max(n_alone, 1)
+
+
+def detector_depth(
+    world: World, camera: D435Config, box: Sequence[float], rng: np.random.Generator
+) -> float | None:
+    """Target depth from the box as the robot reads it: colour-aligned D435 depth, `target_depth_from_box`.
+
+    Only the pixels `target_depth_from_box` looks at (plus a one-pixel rim, so the edge-hole model sees the
+    neighbours) are cast, with the box shifted into that window by whole pixels, which leaves its region intact.
+    """
+    x0, y0, x1, y1 = (float(c) for c in box)
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    half_w, half_h = 0.15 * (x1 - x0), 0.15 * (y1 - y0)
+    col0 = max(math.floor(cx - half_w) - 1, 0)
+    row0 = max(math.floor(cy - half_h) - 1, 0)
+    col1 = min(max(math.ceil(cx + half_w), math.floor(cx) + 1) + 1, camera.width)
+    row1 = min(max(math.ceil(cy + half_h), math.floor(cy) + 1) + 1, camera.height)
+    if col1 <= col0 or row1 <= row0:
+        return None
+    clean, _ = cast_pixels(world, camera, (col0, row0, col1, row1))
+    patch = apply_depth_model(clean, camera, rng)
+    shifted = (x0 - col0, y0 - row0, x1 - col0, y1 - row0)
+    return target_depth_from_box(patch, shifted, camera.min_z_m, camera.max_z_m)
+
+
+def true_cone_depth(world: World, camera: D435Config, box: Sequence[float]) -> float | None:
+    """Z-depth of the cone's surface through the box's centre pixel, with nothing else in the scene.
+
+    When that ray misses the cone (a box drifted off it), the median z-depth of the cone's pixels in the box.
+    """
+    x0, y0, x1, y1 = (float(c) for c in box)
+    col = min(max(int(0.5 * (x0 + x1)), 0), camera.width - 1)
+    row = min(max(int(0.5 * (y0 + y1)), 0), camera.height - 1)
+    depth, label = cast_pixels(world, camera, (col, row, col + 1, row + 1), groups=(3,))
+    if label[0, 0] == LABEL_TARGET:
+        return float(depth[0, 0])
+    window = (
+        max(int(x0), 0), max(int(y0), 0), min(int(math.ceil(x1)), camera.width), min(int(math.ceil(y1)), camera.height)
+    )
+    if window[2] <= window[0] or window[3] <= window[1]:
+        return None
+    depth, label = cast_pixels(world, camera, window, groups=(3,))
+    on_cone = depth[label == LABEL_TARGET]
+    return float(np.median(on_cone)) if on_cone.size else None
+
+
+def map_box_between_cameras(
+    box: Sequence[float], source: D435Config, target: D435Config
+) -> tuple[float, float, float, float]:
+    """A box in `source`'s pixels in `target`'s pixels, through normalised image coordinates (same optical axis).
+
+    Not a plain rescale: the 80 x 48 training camera and the 640 x 480 RGB share the HFOV but not the VFOV.
+    """
+    x0, y0, x1, y1 = (float(c) for c in box)
+
+    def mx(x: float) -> float:
+        return (x - source.cx) / source.fx * target.fx + target.cx
+
+    def my(y: float) -> float:
+        return (y - source.cy) / source.fy * target.fy + target.cy
+
+    return mx(x0), my(y0), mx(x1), my(y1)
+
+
+@dataclass(frozen=True)
+class _Pose:
+    camera_xy: np.ndarray
+    yaw: float
+    distance_m: float
+    bearing_rad: float
+
+
+class FrameSource:
+    """Places the robot of one scenario's episode so the camera sees the target as asked, and renders."""
+
+    def __init__(self, env: CrowdNavEnv, rgb_camera: D435Config, rng: np.random.Generator) -> None:
+        self.env = env
+        self.world = env.world
+        self.rgb_camera = rgb_camera
+        self.rng = rng
+        self.half_fov = math.radians(rgb_camera.hfov_deg) / 2.0
+
+    # -- placement --------------------------------------------------------------------------------------
+    def _base_is_free(self, base_xy: np.ndarray) -> bool:
+        scenario = self.world.scenario
+        hx, hy = scenario.half_extent
+        margin = FOOTPRINT_RADIUS_M + 0.05
+        if abs(base_xy[0]) > hx - margin or abs(base_xy[1]) > hy - margin:
+            return False
+        for x0, y0, x1, y1, _h in scenario.walls:
+            if x0 - margin <= base_xy[0] <= x1 + margin and y0 - margin <= base_xy[1] <= y1 + margin:
+                return False
+        w = self.world
+        if w.active_obstacles:
+            gap = np.hypot(*(w.obstacle_xy - base_xy).T) - w.obstacle_radius - margin
+            if gap.min() < 0:
+                return False
+        return float(np.hypot(*(w.target_xy - base_xy))) > TARGET_BASE_RADIUS_M + margin
+
+    def _line_is_clear(self, start: np.ndarray, end: np.ndarray) -> bool:
+        """No obstacle circle or wall box crosses the floor segment start-end (sampled every 2 cm)."""
+        w = self.world
+        n = max(int(np.hypot(*(end - start)) / 0.02), 2)
+        pts = start + np.linspace(0.0, 1.0, n)[:, None] * (end - start)
+        pts = pts[(np.hypot(*(pts - end).T) > TARGET_BASE_RADIUS_M)]
+        if w.active_obstacles:
+            d = np.hypot(pts[:, None, 0] - w.obstacle_xy[None, :, 0], pts[:, None, 1] - w.obstacle_xy[None, :, 1])
+            if (d < w.obstacle_radius + 0.02).any():
+                return False
+        for x0, y0, x1, y1, _h in w.scenario.walls:
+            inside = (pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1)
+            if inside.any():
+                return False
+        return True
+
+    def _pose_looking_at_target(self, distance: float, bearing: float, clear: bool) -> _Pose | None:
+        target = self.world.target_xy
+        for _ in range(200):
+            phi = self.rng.uniform(-math.pi, math.pi)
+            cam = target + distance * np.array([math.cos(phi), math.sin(phi)])
+            heading_to_target = math.atan2(target[1] - cam[1], target[0] - cam[0])
+            yaw = heading_to_target - bearing
+            base = cam - CAMERA_FORWARD_M * np.array([math.cos(yaw), math.sin(yaw)])
+            if not self._base_is_free(base):
+                continue
+            if clear and not self._line_is_clear(cam, target):
+                continue
+            return _Pose(cam, yaw, distance, bearing)
+        return None
+
+    def place(self, pose: _Pose) -> None:
+        base = pose.camera_xy - CAMERA_FORWARD_M * np.array([math.cos(pose.yaw), math.sin(pose.yaw)])
+        w = self.world
+        w.data.qpos[w.qpos_adr] = [base[0], base[1], pose.yaw]
+        mujoco.mj_forward(w.model, w.data)
+
+    def _move_obstacle(self, index: int, xy: np.ndarray) -> None:
+        w = self.world
+        w.obstacle_xy[index] = xy
+        w.data.mocap_pos[w.obstacle_mocap[index], :2] = xy
+        mujoco.mj_forward(w.model, w.data)
+
+    # -- frames -------------------------------------------------------------------------------------------
+    def clear_pose(self, distance: float) -> _Pose | None:
+        bearing = self.rng.uniform(-1.0, 1.0) * self._max_bearing
+        return self._pose_looking_at_target(distance, bearing, clear=True)
+
+    def occluded_pose(self, distance: float) -> tuple[_Pose, int, np.ndarray] | None:
+        """A pose looking at the target and the obstacle to move onto its line of sight (index, where)."""
+        w = self.world
+        if not w.active_obstacles:
+            return None
+        radius = w.obstacle_radius
+        if distance < radius * 2 + 0.45:
+            return None
+        bearing = self.rng.uniform(-1.0, 1.0) * self._max_bearing
+        pose = self._pose_looking_at_target(distance, bearing, clear=False)
+        if pose is None:
+            return None
+        target = w.target_xy
+        axis = (target - pose.camera_xy) / distance
+        normal = np.array([-axis[1], axis[0]])
+        # The occluder's centre from the camera, keeping it clear of the robot's body and the cone.
+        along = self.rng.uniform(radius + 0.15, distance - radius - TARGET_BASE_RADIUS_M - 0.05)
+        # Angular offset: from half covered by the occluder to just touching the cone's edge, either side.
+        occluder_angle = math.asin(min(radius / along, 0.99))
+        cone_angle = math.asin(min(TARGET_BASE_RADIUS_M / distance, 0.99))
+        offset_angle = occluder_angle + cone_angle * self.rng.uniform(-1.0, 1.0)
+        lateral = along * math.tan(offset_angle) * self.rng.choice([-1.0, 1.0])
+        index = int(self.rng.integers(w.active_obstacles))
+        return pose, index, pose.camera_xy + along * axis + lateral * normal
+
+    def empty_pose(self) -> _Pose | None:
+        """A pose with the target well outside the FOV, facing an obstacle when there is one (half the time)."""
+        w = self.world
+        for _ in range(200):
+            cam = w.target_xy + self.rng.uniform(0.5, 4.0) * _unit(self.rng.uniform(-math.pi, math.pi))
+            if w.active_obstacles and self.rng.random() < 0.5:
+                aim = w.obstacle_xy[int(self.rng.integers(w.active_obstacles))]
+                yaw = math.atan2(aim[1] - cam[1], aim[0] - cam[0]) + self.rng.uniform(-0.3, 0.3)
+            else:
+                yaw = self.rng.uniform(-math.pi, math.pi)
+            to_target = math.atan2(w.target_xy[1] - cam[1], w.target_xy[0] - cam[0])
+            if abs(_wrap(to_target - yaw)) < self.half_fov + math.radians(15):
+                continue
+            base = cam - CAMERA_FORWARD_M * _unit(yaw)
+            if self._base_is_free(base):
+                distance = float(np.hypot(*(w.target_xy - cam)))
+                return _Pose(cam, yaw, distance, _wrap(to_target - yaw))
+        return None
+
+    @property
+    def _max_bearing(self) -> float:
+        return self._bearing_fraction * self.half_fov
+
+    _bearing_fraction = 0.85
+
+
+def _unit(angle: float) -> np.ndarray:
+    return np.array([math.cos(angle), math.sin(angle)])
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+# -- one frame ----------------------------------------------------------------------------------------------
+
+
+def measure_frame(
+    source: FrameSource,
+    detector: Detector,
+    kind: str,
+    pose: _Pose,
+    light_scale: float,
+    iou_threshold: float,
+    rng: np.random.Generator,
+) -> FrameRecord:
+    """Render the placed frame, run the detector and the training emulation on it, and compare with truth."""
+    env, world, rgb_cam = source.env, source.world, source.rgb_camera
+    source.place(pose)
+    with lighting(world.model, light_scale):
+        rgb = world.render_rgb(rgb_cam.width, rgb_cam.height)
+    gt_box, visible = ground_truth(world, rgb_cam)
+    record = FrameRecord(
+        scenario=world.scenario.name,
+        seed=-1,
+        kind=kind,
+        distance_m=pose.distance_m,
+        bearing_deg=math.degrees(pose.bearing_rad),
+        light_scale=light_scale,
+        visible_fraction=visible,
+        gt_box=gt_box,
+        robot_pose=tuple(float(c) for c in world.robot_pose),  # type: ignore[arg-type]
+    )
+    dets = detector.detect(rgb)
+    record.detections = [(d.box_xyxy, d.score) for d in dets]
+    matched: Detection | None = None
+    if gt_box is not None and dets:
+        best_iou, best = max(((box_iou(gt_box, d.box_xyxy), d) for d in dets), key=lambda t: t[0])
+        if best_iou >= iou_threshold:
+            matched, record.matched_iou, record.matched_box = best, best_iou, best.box_xyxy
+    record.false_positives = len(dets) - (1 if matched is not None else 0)
+    if matched is not None:
+        record.detector_features = (matched.u, matched.v, matched.w, matched.h)
+        record.detector_depth_m = detector_depth(world, rgb_cam, matched.box_xyxy, rng)
+        record.true_depth_m = true_cone_depth(world, rgb_cam, matched.box_xyxy)
+    _emulate(record, env, rgb_cam, rng)
+    return record
+
+
+def _emulate(record: FrameRecord, env: CrowdNavEnv, rgb_cam: D435Config, rng: np.random.Generator) -> None:
+    """The training-time emulated detection on this frame, called exactly as `CrowdNavEnv._sense` calls it."""
+    world, camera = env.world, env.camera
+    _, _, visible_fraction = world.depth_frame(camera, env.depth_backend)
+    cam_xyz, cam_yaw = world.camera_pose()
+
+    def read_depth(box_px: tuple[float, float, float, float]) -> float | None:
+        return full_resolution_target_depth(box_px, camera, world.depth_rays, rng)
+
+    emulated: EmulatedDetection = emulate_detection(
+        world.target_xy, cam_xyz, cam_yaw, camera, visible_fraction, read_depth, env.detection_model, rng
+    )
+    record.emulated_visible_fraction = visible_fraction
+    record.emulated_detected = emulated.detected
+    if emulated.detected:
+        box_rgb = map_box_between_cameras(emulated.box_px, camera, rgb_cam)
+        record.emulated_box_rgb = box_rgb
+        record.emulated_depth_m = emulated.depth_m
+        record.emulated_true_depth_m = true_cone_depth(world, rgb_cam, box_rgb)
+        record.emulated_features = (emulated.u, emulated.v, emulated.width_fraction, emulated.height_fraction)
+
+
+# -- the frame set ------------------------------------------------------------------------------------------
+
+
+def generate_records(
+    config: SimEvalConfig,
+    detector: Detector,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[list[FrameRecord], int]:
+    """Render and measure the whole frame set; returns the records and how many asked-for frames had no pose."""
+    rgb_cam = D435Config(width=config.width, height=config.height)
+    edges = config.distance_edges_m
+    per_seed = len(edges) - 1
+    per_seed = per_seed * config.clear_per_bin + config.occluded_per_seed + config.empty_per_seed
+    total = per_seed * len(config.seeds) * len(config.scenarios)
+    records: list[FrameRecord] = []
+    skipped = 0
+    done = 0
+    for s_index, scenario in enumerate(config.scenarios):
+        env = CrowdNavEnv(scenario)
+        try:
+            for seed in config.seeds:
+                env.reset(seed=seed)
+                rng = np.random.default_rng([config.rng_seed, s_index, seed])
+                source = FrameSource(env, rgb_cam, rng)
+                source._bearing_fraction = config.max_bearing_fraction
+                plan = _frame_plan(config, source, rng)
+                for frame_index, (kind, make_pose) in enumerate(plan):
+                    # Sensor noise and the emulation's draws get their own stream, so the frame set does not
+                    # depend on what the detector found on earlier frames.
+                    noise = np.random.default_rng([config.rng_seed, s_index, seed, frame_index, 1])
+                    made = make_pose()
+                    done += 1
+                    if made is None:
+                        skipped += 1
+                        continue
+                    light = config.light_scales[len(records) % len(config.light_scales)]
+                    if kind == "occluded":
+                        pose, index, where = made
+                        before = env.world.obstacle_xy[index].copy()
+                        source._move_obstacle(index, where)
+                        try:
+                            record = measure_frame(
+                                source, detector, kind, pose, light, config.iou_threshold, noise
+                            )
+                        finally:
+                            source._move_obstacle(index, before)
+                        record.occluder = (index, float(where[0]), float(where[1]))
+                    else:
+                        record = measure_frame(source, detector, kind, made, light, config.iou_threshold, noise)
+                    record.seed = seed
+                    records.append(record)
+                    if progress is not None:
+                        progress(done, total)
+        finally:
+            env.close()
+    return records, skipped
+
+
+def _frame_plan(config: SimEvalConfig, source: FrameSource, rng: np.random.Generator) -> list[tuple[str, Callable]]:
+    edges = config.distance_edges_m
+    plan: list[tuple[str, Callable]] = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        for _ in range(config.clear_per_bin):
+            d = float(rng.uniform(lo, hi))
+            plan.append(("clear", lambda d=d: source.clear_pose(d)))
+    for _ in range(config.occluded_per_seed):
+        d = float(rng.uniform(0.8, NEAR_RANGE_M))
+        plan.append(("occluded", lambda d=d: source.occluded_pose(d)))
+    for _ in range(config.empty_per_seed):
+        plan.append(("empty", source.empty_pose))
+    return plan
+
+
+# -- summary ------------------------------------------------------------------------------------------------
+
+
+def _mean(values: Sequence[float]) -> float:
+    return float(np.mean(values)) if len(values) else float("nan")
+
+
+def _ratio(num: int, den: int) -> float:
+    return num / den if den else float("nan")
+
+
+def _group_stats(records: Sequence[FrameRecord]) -> dict[str, float]:
+    """Detector and emulation numbers over a group of frames that all have the target in view."""
+    with_gt = [r for r in records if r.gt_box is not None]
+    hits = [r for r in with_gt if r.detected]
+    depth_err = [
+        r.detector_depth_m - r.true_depth_m
+        for r in hits
+        if r.detector_depth_m is not None and r.true_depth_m is not None
+    ]
+    emu = [r for r in with_gt if r.emulated_detected]
+    emu_depth_err = [
+        r.emulated_depth_m - r.emulated_true_depth_m
+        for r in emu
+        if r.emulated_depth_m is not None and r.emulated_true_depth_m is not None
+    ]
+    both = [r for r in hits if r.emulated_detected and r.emulated_box_rgb is not None]
+    centre_diff = [_centre_distance(r.matched_box, r.emulated_box_rgb) for r in both]  # type: ignore[arg-type]
+    depth_diff = [
+        r.emulated_depth_m - r.detector_depth_m
+        for r in both
+        if r.emulated_depth_m is not None and r.detector_depth_m is not None
+    ]
+    return {
+        "frames": float(len(with_gt)),
+        "recall": _ratio(len(hits), len(with_gt)),
+        "mean_iou": _mean([r.matched_iou for r in hits]),  # type: ignore[misc]
+        "depth_valid": _ratio(len(depth_err), len(hits)),
+        "depth_mae_m": _mean(np.abs(depth_err)),
+        "depth_bias_m": _mean(depth_err),
+        "emulated_rate": _ratio(len(emu), len(with_gt)),
+        "emulated_depth_mae_m": _mean(np.abs(emu_depth_err)),
+        "centre_diff_px": _mean(centre_diff),
+        "depth_diff_m": _mean(np.abs(depth_diff)),
+    }
+
+
+def _centre_distance(a: Sequence[float], b: Sequence[float]) -> float:
+    return float(math.hypot(0.5 * (a[0] + a[2] - b[0] - b[2]), 0.5 * (a[1] + a[3] - b[1] - b[3])))
+
+
+def summarise(records: Sequence[FrameRecord], config: SimEvalConfig, skipped: int = 0) -> dict:
+    """Precision, recall, IoU and depth error overall and by bin, and the detector-vs-emulation comparison."""
+    with_gt = [r for r in records if r.gt_box is not None]
+    tp = sum(r.detected for r in records)
+    fp = sum(r.false_positives for r in records)
+    target_set = [r for r in with_gt if r.distance_m <= NEAR_RANGE_M and r.visible_fraction > MOSTLY_VISIBLE]
+    target_hits = sum(r.detected for r in target_set)
+    overall = {
+        "frames": len(records),
+        "frames_with_target": len(with_gt),
+        "frames_without_target": len(records) - len(with_gt),
+        "skipped_poses": skipped,
+        "true_positives": tp,
+        "false_positives": fp,
+        "false_negatives": len(with_gt) - tp,
+        "precision": _ratio(tp, tp + fp),
+        "recall": _ratio(tp, len(with_gt)),
+        "recall_near_mostly_visible": _ratio(target_hits, len(target_set)),
+        "near_mostly_visible_frames": len(target_set),
+        "mean_iou": _mean([r.matched_iou for r in records if r.detected]),  # type: ignore[misc]
+        "false_positives_on_empty_frames": sum(r.false_positives for r in records if r.gt_box is None),
+        "emulated_false_positives": 0,
+    }
+    overall.update({k: v for k, v in _group_stats(records).items() if k.startswith(("depth", "emulated", "centre"))})
+    overall["meets_recall_target"] = bool(overall["recall_near_mostly_visible"] >= RECALL_TARGET)
+    overall["meets_precision_target"] = bool(overall["precision"] >= PRECISION_TARGET)
+
+    def grouped(key: Callable[[FrameRecord], str | None], order: Sequence[str]) -> dict[str, dict[str, float]]:
+        out: dict[str, list[FrameRecord]] = {name: [] for name in order}
+        for r in with_gt:
+            name = key(r)
+            if name is not None:
+                out.setdefault(name, []).append(r)
+        return {name: _group_stats(rs) for name, rs in out.items() if rs}
+
+    dist_edges = config.distance_edges_m
+    dist_names = [f"{lo:g}-{hi:g} m" for lo, hi in zip(dist_edges[:-1], dist_edges[1:], strict=True)]
+    vis_names = [
+        f"{lo:.2f}-{min(hi, 1.0):.2f}" for lo, hi in zip(VISIBILITY_EDGES[:-1], VISIBILITY_EDGES[1:], strict=True)
+    ]
+    by_distance = grouped(lambda r: _named_bin(dist_edges, r.distance_m, dist_names), dist_names)
+    by_visibility = grouped(lambda r: _named_bin(VISIBILITY_EDGES, r.visible_fraction, vis_names), vis_names)
+    by_scenario = grouped(lambda r: r.scenario, list(config.scenarios))
+    light_names = [f"x{s:g}" for s in config.light_scales]
+    by_light = grouped(lambda r: f"x{r.light_scale:g}", light_names)
+    by_kind = grouped(lambda r: r.kind, ["clear", "occluded"])
+    for name, rows in (("by_scenario", by_scenario), ("by_light", by_light)):
+        for group_name in list(rows):
+            members = [r for r in records if (r.scenario if name == "by_scenario" else f"x{r.light_scale:g}") == group_name]
+            rows[group_name]["false_positives"] = float(sum(r.false_positives for r in members))
+            rows[group_name]["all_frames"] = float(len(members))
+    return {
+        "overall": overall,
+        "by_distance": by_distance,
+        "by_visibility": by_visibility,
+        "by_scenario": by_scenario,
+        "by_light": by_light,
+        "by_kind": by_kind,
+        "emulation_features": _feature_differences(with_gt),
+        "targets": {"recall_near_mostly_visible": RECALL_TARGET, "precision": PRECISION_TARGET},
+        "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()},
+    }
+
+
+def _named_bin(edges: Sequence[float], value: float, names: Sequence[str]) -> str | None:
+    for (lo, hi), name in zip(zip(edges[:-1], edges[1:], strict=True), names, strict=True):
+        if lo <= value < hi:
+            return name
+    if math.isclose(value, edges[-1]):
+        return names[-1]
+    return None
+
+
+def _feature_differences(with_gt: Sequence[FrameRecord]) -> dict[str, float]:
+    """Mean (emulated - detector) and mean |difference| of the policy's target features u, v, w, h."""
+    pairs = [
+        (np.asarray(r.emulated_features), np.asarray(r.detector_features))
+        for r in with_gt
+        if r.emulated_features is not None and r.detector_features is not None
+    ]
+    out: dict[str, float] = {"frames": float(len(pairs))}
+    if not pairs:
+        return out
+    diff = np.stack([e - d for e, d in pairs])
+    for i, name in enumerate(("u", "v", "w", "h")):
+        out[f"{name}_bias"] = float(diff[:, i].mean())
+        out[f"{name}_mae"] = float(np.abs(diff[:, i]).mean())
+    return out
+
+
+# -- table --------------------------------------------------------------------------------------------------
+
+
+def _fmt(value: float, digits: int = 2) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{value:.{digits}f}"
+
+
+def format_table(summary: dict) -> list[str]:
+    """Plain text lines: the headline numbers against the targets, then one table per grouping."""
+    o = summary["overall"]
+    lines = [
+        f"Cone detector on MuJoCo frames: {o['frames']} frames ({o['frames_with_target']} with the target, "
+        f"{o['frames_without_target']} without; {o['skipped_poses']} poses not placeable)",
+        f"  precision {_fmt(o['precision'], 3)} (target >= {PRECISION_TARGET})  "
+        f"TP {o['true_positives']}  FP {o['false_positives']} ({o['false_positives_on_empty_frames']} on empty "
+        f"frames)  FN {o['false_negatives']}",
+        f"  recall {_fmt(o['recall'], 3)}; within {NEAR_RANGE_M:g} m and > {MOSTLY_VISIBLE:g} visible: "
+        f"{_fmt(o['recall_near_mostly_visible'], 3)} of {o['near_mostly_visible_frames']} (target >= {RECALL_TARGET})",
+        f"  mean IoU {_fmt(o['mean_iou'], 3)}  depth MAE {_fmt(o['depth_mae_m'], 3)} m (bias "
+        f"{_fmt(o['depth_bias_m'], 3)} m, valid {_fmt(o['depth_valid'], 2)})",
+        f"  targets met: recall {'yes' if o['meets_recall_target'] else 'NO'}, "
+        f"precision {'yes' if o['meets_precision_target'] else 'NO'}",
+    ]
+    header = (
+        f"{'':>14} {'n':>4} {'recall':>6} {'IoU':>5} {'dMAE m':>7} {'dBias m':>7} {'dValid':>6} | "
+        f"{'emuRate':>7} {'emu dMAE':>8} {'ctrDiff px':>10} {'|dz| emu-det':>12}"
+    )
+    for title, key in (
+        ("By distance", "by_distance"),
+        ("By visible fraction", "by_visibility"),
+        ("By frame kind", "by_kind"),
+        ("By scenario", "by_scenario"),
+        ("By lighting", "by_light"),
+    ):
+        lines += ["", title, header]
+        for name, s in summary[key].items():
+            extra = f"  FP {int(s['false_positives'])}/{int(s['all_frames'])} frames" if "false_positives" in s else ""
+            lines.append(
+                f"{name:>14} {int(s['frames']):>4} {_fmt(s['recall']):>6} {_fmt(s['mean_iou']):>5} "
+                f"{_fmt(s['depth_mae_m'], 3):>7} {_fmt(s['depth_bias_m'], 3):>7} {_fmt(s['depth_valid']):>6} | "
+                f"{_fmt(s['emulated_rate']):>7} {_fmt(s['emulated_depth_mae_m'], 3):>8} "
+                f"{_fmt(s['centre_diff_px'], 1):>10} {_fmt(s['depth_diff_m'], 3):>12}{extra}"
+            )
+    f = summary["emulation_features"]
+    if f.get("frames"):
+        lines += [
+            "",
+            f"Policy target features, emulated (training) - detector (robot), over {int(f['frames'])} frames:",
+            "  " + "  ".join(f"{n}: bias {_fmt(f[n + '_bias'], 3)} MAE {_fmt(f[n + '_mae'], 3)}" for n in "uvwh"),
+        ]
+    return lines
+
+
+# -- entry point --------------------------------------------------------------------------------------------
+
+
+def run_sim_detection_eval(
+    quick: bool = False,
+    config: SimEvalConfig | None = None,
+    detector: Detector | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    include_frames: bool = False,
+) -> dict:
+    """Render the frame set, evaluate `detector` (the cone detector by default) and the emulation on it.
+
+    Returns the summary dict (see `summarise`) with 'table' (printable lines), 'seconds', and, when
+    `include_frames`, 'frames': one dict per frame.
+    """
+    cfg = config or (SimEvalConfig.quick() if quick else SimEvalConfig())
+    det = detector or ConeDetector()
+    start = time.perf_counter()
+    records, skipped = generate_records(cfg, det, progress)
+    summary = summarise(records, cfg, skipped)
+    summary["seconds"] = time.perf_counter() - start
+    summary["table"] = format_table(summary)
+    if include_frames:
+        summary["frames"] = [asdict(r) for r in records]
+    return summary

@@ -1,0 +1,344 @@
+"""`sanav train`: the SAN-TD3 training loop, readable top to bottom (CleanRL style), resumable.
+
+Loop: act with exploration noise -> step the env -> store in the replay buffer -> `updates_per_step` agent
+updates -> every `eval_every_episodes` episodes a deterministic evaluation on fixed seeds -> checkpoint.
+An obstacle-count curriculum raises the number of obstacles when the recent success rate is high.
+Everything needed to resume (networks, optimisers, targets, RNG states, curriculum, counters, the replay
+buffer) is written atomically to the run folder; `--resume` continues where it stopped; `--hours` stops
+cleanly within the budget.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import pickle
+import random
+import sys
+import time
+import tomllib
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from policy.checkpoint import atomic_torch_save, build_agent, save_policy, versions
+from policy.networks import NetworkConfig
+from policy.replay_buffer import ReplayBuffer
+
+ALGOS = ("san-td3", "td3", "dqn-san")
+
+
+@dataclass
+class TrainConfig:
+    """Every training setting; a TOML file may set any of them (unknown keys are refused by name)."""
+
+    scenario: str = "dynamic12"
+    algo: str = "san-td3"
+    seed: int = 0
+    total_steps: int = 1_000_000
+    hours: float | None = None
+    buffer_capacity: int = 200_000
+    batch_size: int = 128
+    learning_starts: int = 2_000
+    updates_per_step: float = 0.5
+    exploration_noise: float = 0.2
+    """Gaussian exploration noise in normalised action units."""
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.05
+    epsilon_decay_steps: int = 50_000
+    """DQN only: epsilon-greedy schedule."""
+    n_step: int = 3
+    gamma: float = 0.99
+    shift_px: int = 1
+    curriculum: bool = True
+    curriculum_start: int = 0
+    curriculum_window: int = 50
+    curriculum_promote_at: float = 0.7
+    curriculum_step: int = 2
+    eval_every_episodes: int = 100
+    eval_episodes: int = 20
+    checkpoint_every_steps: int = 20_000
+    save_buffer: bool = True
+    num_threads: int = 2
+    cnn: str = "default"
+
+
+def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
+    raw: dict[str, Any] = {}
+    if path is not None:
+        raw = tomllib.loads(Path(path).read_text())
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = set(raw) - names
+    if unknown:
+        raise ValueError(f"train config {path}: unknown key {sorted(unknown)[0]!r}; allowed: {', '.join(sorted(names))}")
+    raw.update({k: v for k, v in overrides.items() if v is not None})
+    config = TrainConfig(**raw)
+    if config.algo not in ALGOS:
+        raise ValueError(f"algo {config.algo!r}: expected one of {', '.join(ALGOS)}")
+    return config
+
+
+def make_agent(config: TrainConfig, spec):
+    network = NetworkConfig.from_spec(spec, use_san=config.algo != "td3", cnn=config.cnn)
+    base = {"network": dataclasses.asdict(network), "gamma": config.gamma, "n_step": config.n_step, "seed": config.seed}
+    return build_agent(config.algo, base)
+
+
+@dataclass
+class TrainState:
+    """Counters and curriculum, saved with every checkpoint."""
+
+    env_steps: int = 0
+    episodes: int = 0
+    updates: int = 0
+    obstacle_count: int = 0
+    wall_clock_s: float = 0.0
+    recent: deque = field(default_factory=lambda: deque(maxlen=100))
+    best_eval_success: float = -1.0
+
+
+class Trainer:
+    """Owns the env, agent, buffer and run folder; `run()` trains until steps or hours are spent."""
+
+    def __init__(self, config: TrainConfig, run_dir: Path, resume: bool = False) -> None:
+        from sim.env import CrowdNavEnv
+
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(config.num_threads)
+        self.env = CrowdNavEnv(scenario=config.scenario)
+        self.eval_env = CrowdNavEnv(scenario=config.scenario)
+        self.agent = make_agent(config, self.env.spec_obs)
+        self.buffer = ReplayBuffer(
+            config.buffer_capacity, self.env.spec_obs, n_envs=1, n_step=config.n_step, gamma=config.gamma,
+            shift_px=config.shift_px, seed=config.seed,
+        )
+        self.state = TrainState(obstacle_count=config.curriculum_start if config.curriculum else self.env.obstacle_count)
+        self.rng = np.random.default_rng(config.seed)
+        if resume:
+            self._load()
+        else:
+            random.seed(config.seed)
+            torch.manual_seed(config.seed)
+
+    # -- acting -------------------------------------------------------------------------------------------
+    def _act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        cfg = self.config
+        if self.state.env_steps < cfg.learning_starts:
+            return self._random_action()
+        if cfg.algo == "dqn-san":
+            frac = min(1.0, self.state.env_steps / cfg.epsilon_decay_steps)
+            epsilon = cfg.epsilon_start + frac * (cfg.epsilon_end - cfg.epsilon_start)
+            return self.agent.act(obs, epsilon=epsilon)
+        return self.agent.act(obs, noise_std=cfg.exploration_noise)
+
+    def _random_action(self) -> np.ndarray:
+        if self.config.algo == "dqn-san":
+            from policy.dqn import DISCRETE_ACTIONS
+
+            return DISCRETE_ACTIONS[self.rng.integers(len(DISCRETE_ACTIONS))].astype(np.float32)
+        low, high = self.env.action_space.low, self.env.action_space.high
+        return self.rng.uniform(low, high).astype(np.float32)
+
+    # -- the loop -----------------------------------------------------------------------------------------
+    def run(self, progress: bool = True) -> dict[str, Any]:
+        from tqdm import tqdm
+
+        cfg = self.config
+        start = time.monotonic()
+        budget_s = cfg.hours * 3600.0 if cfg.hours else math.inf
+        base_clock = self.state.wall_clock_s
+        self.env.set_obstacle_count(self.state.obstacle_count)
+        obs, _ = self.env.reset(seed=int(self.rng.integers(1 << 31)))
+        episode_return = 0.0
+        update_debt = 0.0
+        bar = tqdm(total=cfg.total_steps, initial=self.state.env_steps, unit="step", file=sys.stderr,
+                   disable=not progress, desc=f"train {cfg.algo} {cfg.scenario}")
+        last_checkpoint = self.state.env_steps
+        stopped_by = "steps"
+        while self.state.env_steps < cfg.total_steps:
+            if time.monotonic() - start > budget_s:
+                stopped_by = "hours"
+                break
+            action = self._act(obs)
+            next_obs, reward, terminated, truncated, info = self.env.step(action)
+            self.buffer.add(obs, action, reward, terminated, truncated, next_obs)
+            self.state.env_steps += 1
+            episode_return += reward
+            obs = next_obs
+            if self.state.env_steps >= cfg.learning_starts:
+                update_debt += cfg.updates_per_step
+                while update_debt >= 1.0:
+                    self.agent.update(self.buffer.sample(cfg.batch_size, augment=cfg.shift_px > 0))
+                    self.state.updates += 1
+                    update_debt -= 1.0
+            if terminated or truncated:
+                self._end_episode(info, episode_return)
+                episode_return = 0.0
+                obs, _ = self.env.reset(seed=int(self.rng.integers(1 << 31)))
+                rate = np.mean(self.state.recent) if self.state.recent else 0.0
+                bar.set_postfix(ep=self.state.episodes, succ=f"{rate:.2f}", obst=self.state.obstacle_count,
+                                upd=self.state.updates)
+                if self.state.episodes % cfg.eval_every_episodes == 0:
+                    self._evaluate()
+            if self.state.env_steps - last_checkpoint >= cfg.checkpoint_every_steps:
+                self.state.wall_clock_s = base_clock + time.monotonic() - start
+                self.save(with_buffer=False)
+                last_checkpoint = self.state.env_steps
+            bar.update(1)
+        bar.close()
+        self.buffer.end_episode()
+        self.state.wall_clock_s = base_clock + time.monotonic() - start
+        self.save(with_buffer=cfg.save_buffer)
+        self.plot_curve()
+        return {"stopped_by": stopped_by, "env_steps": self.state.env_steps, "episodes": self.state.episodes,
+                "updates": self.state.updates, "wall_clock_s": self.state.wall_clock_s}
+
+    def _end_episode(self, info: dict[str, Any], episode_return: float) -> None:
+        cfg = self.config
+        success = info.get("outcome") == "success"
+        self.state.episodes += 1
+        self.state.recent.append(float(success))
+        self._log("train", {"episode": self.state.episodes, "env_steps": self.state.env_steps,
+                            "updates": self.state.updates, "return": episode_return, "outcome": info.get("outcome"),
+                            "obstacles": self.state.obstacle_count,
+                            "wall_clock_s": self.state.wall_clock_s})
+        window = list(self.state.recent)[-cfg.curriculum_window :]
+        if (
+            cfg.curriculum
+            and len(window) == cfg.curriculum_window
+            and np.mean(window) >= cfg.curriculum_promote_at
+            and self.state.obstacle_count < self.env.world.max_obstacles
+        ):
+            self.state.obstacle_count = min(self.env.world.max_obstacles, self.state.obstacle_count + cfg.curriculum_step)
+            self.env.set_obstacle_count(self.state.obstacle_count)
+            self.state.recent.clear()
+
+    def _evaluate(self) -> float:
+        """Deterministic episodes on fixed seeds (10_000 + i) at the scenario's full obstacle count."""
+        from policy.evaluation import run_episode
+
+        class Greedy:
+            name = "greedy"
+
+            def __init__(self, agent):
+                self.agent = agent
+
+            def reset(self):
+                pass
+
+            def act(self, obs):
+                return self.agent.act(obs)
+
+        outcomes = [run_episode(self.eval_env, Greedy(self.agent), i, 10_000 + i).outcome
+                    for i in range(self.config.eval_episodes)]
+        success = float(np.mean([o == "success" for o in outcomes]))
+        self._log("eval", {"episode": self.state.episodes, "env_steps": self.state.env_steps,
+                           "updates": self.state.updates, "success_rate": success,
+                           "collision_rate": float(np.mean([o.startswith("collision") for o in outcomes])),
+                           "wall_clock_s": self.state.wall_clock_s})
+        if success > self.state.best_eval_success:
+            self.state.best_eval_success = success
+            save_policy(self.run_dir / "best_policy.pt", self.config.algo, self.agent,
+                        {"eval_success_rate": success, "env_steps": self.state.env_steps})
+        return success
+
+    # -- logs and plots -----------------------------------------------------------------------------------
+    def _log(self, kind: str, row: dict[str, Any]) -> None:
+        path = self.run_dir / f"{kind}_log.csv"
+        new = not path.exists()
+        with path.open("a", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(row))
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def plot_curve(self) -> Path | None:
+        return plot_learning_curve(self.run_dir, self.run_dir / "learning_curve.png")
+
+    # -- persistence --------------------------------------------------------------------------------------
+    def save(self, with_buffer: bool) -> None:
+        state = {
+            "format": "sanav-train",
+            "format_version": 1,
+            "algo": self.config.algo,
+            "config": self.agent.state_dict()["config"],
+            "agent": self.agent.state_dict(),
+            "train_config": dataclasses.asdict(self.config),
+            "train_state": pickle.dumps(self.state),
+            "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
+                    "python": random.getstate(), "env": self.env.np_random.bit_generator.state},
+            "versions": versions(),
+        }
+        atomic_torch_save(state, self.run_dir / "checkpoint.pt")
+        save_policy(self.run_dir / "policy.pt", self.config.algo, self.agent,
+                    {"env_steps": self.state.env_steps, "episodes": self.state.episodes})
+        if with_buffer:
+            self.buffer.save(self.run_dir / "buffer.npz")
+
+    def _load(self) -> None:
+        path = self.run_dir / "checkpoint.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {path}")
+        data = torch.load(path, map_location="cpu", weights_only=False)
+        saved = data["train_config"]
+        mine = dataclasses.asdict(self.config)
+        for key in ("algo", "scenario", "cnn", "n_step"):
+            if saved[key] != mine[key]:
+                raise ValueError(f"--resume: {key} is {saved[key]!r} in {path}, {mine[key]!r} now")
+        self.agent.load_state_dict(data["agent"])
+        self.state = pickle.loads(data["train_state"])
+        self.rng.bit_generator.state = data["rng"]["numpy"]
+        torch.set_rng_state(data["rng"]["torch"])
+        random.setstate(data["rng"]["python"])
+        buffer_path = self.run_dir / "buffer.npz"
+        if buffer_path.is_file():
+            self.buffer = ReplayBuffer.load(buffer_path)
+
+
+def plot_learning_curve(run_dir: Path, out: Path) -> Path | None:
+    """Episode return and success rate against episodes (as the paper's Figure 9)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train_log = run_dir / "train_log.csv"
+    if not train_log.exists():
+        return None
+    with train_log.open() as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return None
+    episodes = np.array([int(r["episode"]) for r in rows])
+    returns = np.array([float(r["return"]) for r in rows])
+    success = np.array([r["outcome"] == "success" for r in rows], float)
+    k = max(1, min(50, len(rows) // 10))
+    kernel = np.ones(k) / k
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax1.plot(episodes, returns, color="0.8", lw=0.5)
+    ax1.plot(episodes[k - 1 :], np.convolve(returns, kernel, "valid"), color="tab:blue")
+    ax1.set_xlabel("episode")
+    ax1.set_ylabel("episode return")
+    ax2.plot(episodes[k - 1 :], np.convolve(success, kernel, "valid"), color="tab:green", label=f"train (mean of {k})")
+    eval_log = run_dir / "eval_log.csv"
+    if eval_log.exists():
+        with eval_log.open() as fh:
+            ev = list(csv.DictReader(fh))
+        if ev:
+            ax2.plot([int(r["episode"]) for r in ev], [float(r["success_rate"]) for r in ev], "o-", color="tab:orange",
+                     label="eval (full obstacle count)")
+    ax2.set_xlabel("episode")
+    ax2.set_ylabel("success rate")
+    ax2.set_ylim(-0.02, 1.02)
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

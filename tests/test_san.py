@@ -1,0 +1,97 @@
+"""The SAN: masking of padded history rows, the all-padding first step, the attention weights it exposes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from policy.san import SAN_OUT_FEATURES, SanConfig, SelfAttentionNetwork, attention_to_history
+
+T = 20
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One intra-op thread: on a shared 2-core machine a second OpenMP thread mostly waits for a busy core."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _inputs(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    target_history = torch.rand(batch, T, 3, generator=g) * 2 - 1
+    target_history[..., 2] = (target_history[..., 2] > 0).float()
+    action_history = torch.stack(
+        (torch.rand(batch, T, generator=g) * 0.55, torch.rand(batch, T, generator=g) * 3 - 1.5), dim=-1
+    )
+    mask = torch.ones(batch, T)
+    for b in range(batch):
+        mask[b, : b * 3] = 0.0  # sample b has 3b rows of padding (all padding from b = 7 on)
+    return target_history, action_history, mask
+
+
+def test_output_and_attention_shapes_rows_sum_to_one() -> None:
+    san = SelfAttentionNetwork()
+    features, weights = san(*_inputs(4), return_attention=True)
+    assert features.shape == (4, SAN_OUT_FEATURES)
+    assert weights.shape == (4, SanConfig().heads, T + 1, T + 1)
+    torch.testing.assert_close(weights.sum(dim=-1), torch.ones(4, SanConfig().heads, T + 1))
+
+
+def test_padded_rows_get_zero_attention() -> None:
+    san = SelfAttentionNetwork()
+    target_history, action_history, mask = _inputs(6)
+    _, weights = san(target_history, action_history, mask, return_attention=True)
+    key_padded = torch.cat((torch.zeros(6, 1, dtype=torch.bool), mask == 0), dim=1)  # summary key always valid
+    padded_weights = weights.permute(0, 3, 1, 2)[key_padded]
+    assert padded_weights.numel() > 0
+    assert (padded_weights == 0).all()
+    history = attention_to_history(weights, mask)
+    assert history.shape == (6, T)
+    assert (history[mask == 0] == 0).all()
+    assert (history[mask == 1] > 0).all()
+
+
+def test_all_padding_history_gives_finite_output() -> None:
+    san = SelfAttentionNetwork()
+    target_history, action_history, _ = _inputs(3)
+    mask = torch.zeros(3, T)
+    features, weights = san(target_history, action_history, mask, return_attention=True)
+    assert torch.isfinite(features).all() and torch.isfinite(weights).all()
+    # Only the summary key is valid, so every query puts all its weight on it.
+    torch.testing.assert_close(weights[..., 0], torch.ones(3, SanConfig().heads, T + 1))
+    assert torch.isfinite(san(target_history, action_history, mask)).all()  # fused path too
+    features.sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in san.parameters() if p.grad is not None)
+
+
+def test_padding_content_is_ignored_and_valid_rows_matter() -> None:
+    san = SelfAttentionNetwork()
+    target_history, action_history, mask = _inputs(5)
+    base = san(target_history, action_history, mask)
+    scrambled_t, scrambled_a = target_history.clone(), action_history.clone()
+    scrambled_t[mask == 0] = 7.0
+    scrambled_a[mask == 0] = -3.0
+    torch.testing.assert_close(san(scrambled_t, scrambled_a, mask), base)
+    changed = target_history.clone()
+    changed[:, -1, 0] += 0.5  # the newest row is valid in every sample
+    assert (san(changed, action_history, mask) - base).abs().amax(dim=1).min() > 1e-4
+
+
+def test_fused_and_explicit_attention_agree() -> None:
+    san = SelfAttentionNetwork()
+    inputs = _inputs(8)
+    explicit, _ = san(*inputs, return_attention=True)
+    torch.testing.assert_close(san(*inputs), explicit, rtol=1e-5, atol=1e-5)
+
+
+def test_history_order_matters() -> None:
+    """Positional encoding: the same rows in another order are a different history."""
+    san = SelfAttentionNetwork()
+    target_history, action_history, _ = _inputs(2)
+    mask = torch.ones(2, T)
+    base = san(target_history, action_history, mask)
+    flipped = san(target_history.flip(1), action_history.flip(1), mask)
+    assert (base - flipped).abs().max() > 1e-4
