@@ -8,8 +8,9 @@
   trains on a GPU, not here.
 - `default`: sized for training on 2 CPU cores at the 48x80 min-pooled depth the simulator serves. A 4x4
   stride-4 "patchify" first convolution cuts the pixel count by 16 at almost no cost, two small 3x3
-  convolutions follow, then a linear layer with LayerNorm to `DEFAULT_FEATURES`. The budget is a TD3 update
-  at batch 128 well under 25 ms (see `policy.td3.bench_td3_updates`).
+  stride-2 convolutions follow (to 64 x 3 x 5, each cell about 14 x 14 degrees of the view), then a linear
+  layer with LayerNorm to `DEFAULT_FEATURES`. The budget is a TD3 update at batch 128 under 25 ms (see
+  `policy.td3.bench_td3_updates`); a stride-1 third conv (32 x 6 x 10) cost 1.5x as much.
 
 Depth enters both as metres -> [0, 1] over `depth_max_m`, with holes (0 = no data) kept as 0. A hole is
 therefore indistinguishable from "touching the lens"; the D435's MinZ (~0.17 m) means real depth never
@@ -33,8 +34,8 @@ PAPER_GRID_HW = (2, 5)
 PAPER_FEATURES = 1024
 
 DEFAULT_INPUT_HW = (48, 80)
-DEFAULT_CHANNELS = (16, 32, 32)
-"""Patchify conv 4x4/4 -> 16 ch at 12x20; 3x3/2 -> 32 ch at 6x10; 3x3/1 -> 32 ch at 6x10."""
+DEFAULT_CHANNELS = (16, 32, 64)
+"""Patchify conv 4x4/4 -> 16 ch at 12x20; 3x3/2 -> 32 ch at 6x10; 3x3/2 -> 64 ch at 3x5 (like the paper's 2x5)."""
 DEFAULT_FEATURES = 192
 
 
@@ -80,7 +81,9 @@ def min_pool_depth(depth_hw: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
 class PaperDepthCnn(nn.Module):
     """The paper's 8-layer CNN: 1x720x1280 -> 2048x2x5 -> FC 1024 (see the module docstring)."""
 
-    def __init__(self, input_hw: tuple[int, int] = PAPER_INPUT_HW, channels: tuple[int, ...] = PAPER_CHANNELS):
+    def __init__(
+        self, input_hw: tuple[int, int] = PAPER_INPUT_HW, channels: tuple[int, ...] = PAPER_CHANNELS
+    ):
         super().__init__()
         layers: list[nn.Module] = []
         in_ch = 1
@@ -93,7 +96,9 @@ class PaperDepthCnn(nn.Module):
             raise ValueError(f"input {input_hw} is too small for {len(channels)} 2x2 pools")
         self.conv = nn.Sequential(*layers)
         self.grid_chw = (in_ch, height, width)
-        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(in_ch * height * width, PAPER_FEATURES), nn.ReLU(inplace=True))
+        self.fc = nn.Sequential(
+            nn.Flatten(), nn.Linear(in_ch * height * width, PAPER_FEATURES), nn.ReLU(inplace=True)
+        )
         self.out_features = PAPER_FEATURES
 
     def forward(self, depth01: torch.Tensor) -> torch.Tensor:
@@ -117,7 +122,7 @@ class DefaultDepthCnn(nn.Module):
             nn.ReLU(inplace=True),
             nn.Conv2d(c1, c2, kernel_size=3, stride=2, padding=1),
             nn.ReLU(inplace=True),
-            nn.Conv2d(c2, c3, kernel_size=3, stride=1, padding=1),
+            nn.Conv2d(c2, c3, kernel_size=3, stride=2, padding=1),
             nn.ReLU(inplace=True),
         )
         with torch.no_grad():
@@ -125,12 +130,15 @@ class DefaultDepthCnn(nn.Module):
         self.grid_chw = tuple(int(s) for s in grid)
         flat = int(np.prod(self.grid_chw))
         # LayerNorm keeps the critic-trained features on a fixed scale for the actor and the target nets.
-        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(flat, out_features), nn.LayerNorm(out_features))
+        self.fc = nn.Sequential(nn.Linear(flat, out_features), nn.LayerNorm(out_features))
         self.out_features = out_features
 
     def forward(self, depth01: torch.Tensor) -> torch.Tensor:
         """(B, 1, H, W) depth in [0, 1] -> (B, out_features)."""
-        return self.fc(self.conv(depth01))
+        grid = self.conv(depth01)
+        # Flatten in (H, W, C) order: a view of a channels_last grid, so neither the flatten nor its
+        # gradient (which would come back NCHW and hit PyTorch's slow mixed-layout ReLU backward) copies.
+        return self.fc(grid.permute(0, 2, 3, 1).flatten(1))
 
 
 def make_depth_cnn(kind: CnnKind, input_hw: tuple[int, int]) -> nn.Module:

@@ -51,8 +51,8 @@ class DQNConfig:
 def action_indices(actions: np.ndarray | torch.Tensor) -> torch.Tensor:
     """Raw (N, 2) actions -> index of the nearest discrete action (distance in units of each half-range)."""
     actions = torch.as_tensor(actions, dtype=torch.float32)
-    table = torch.as_tensor(DISCRETE_ACTIONS)
-    scale = torch.tensor([(V_MAX_MPS - V_MIN_MPS) / 2.0, W_MAX_RADPS])
+    table = torch.as_tensor(DISCRETE_ACTIONS, device=actions.device)
+    scale = torch.tensor([(V_MAX_MPS - V_MIN_MPS) / 2.0, W_MAX_RADPS], device=actions.device)
     distance = (((actions[:, None, :] - table[None]) / scale) ** 2).sum(dim=-1)
     return distance.argmin(dim=1)
 
@@ -60,27 +60,31 @@ def action_indices(actions: np.ndarray | torch.Tensor) -> torch.Tensor:
 class DQNAgent:
     """Encoder (CNN + SAN) + Q head over `DISCRETE_ACTIONS`, with target copies (module docstring)."""
 
-    def __init__(self, config: DQNConfig = DQNConfig()):
+    def __init__(self, config: DQNConfig = DQNConfig(), device: torch.device | str = "cpu"):
         self.config = config
+        self.device = torch.device(device)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
-            self.encoder = Encoder(config.network)
-            self.q_head = QHead(self.encoder.out_features, config.network.hidden, len(DISCRETE_ACTIONS))
+            self.encoder = Encoder(config.network).to(self.device)
+            n_actions = len(DISCRETE_ACTIONS)
+            self.q_head = QHead(self.encoder.out_features, config.network.hidden, n_actions).to(self.device)
         self.encoder_target = frozen_copy(self.encoder)
         self.q_head_target = frozen_copy(self.q_head)
-        self.optimizer = torch.optim.Adam([*self.encoder.parameters(), *self.q_head.parameters()], lr=config.lr, fused=True)
+        self.optimizer = torch.optim.Adam(
+            [*self.encoder.parameters(), *self.q_head.parameters()], lr=config.lr, fused=True
+        )
         self.explore_rng = np.random.default_rng(config.seed + 1)
         self.updates = 0
 
     def q_values(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """Q of every discrete action for one obs (35,) or a batch (N, 35)."""
         with torch.inference_mode():
-            q = self.q_head(self.encoder(obs_to_tensors(obs))).numpy()
+            q = self.q_head(self.encoder(obs_to_tensors(obs, self.device))).cpu().numpy()
         return q[0] if np.ndim(obs["depth"]) == 2 else q
 
     def update(self, batch: Mapping[str, object]) -> dict[str, float]:
         """One double-DQN step on a replay-buffer sample."""
-        data = batch_to_tensors(batch)
+        data = batch_to_tensors(batch, self.device)
         taken = action_indices(data["action"])
 
         with torch.no_grad():
@@ -107,14 +111,16 @@ class DQNAgent:
         """
         single = np.ndim(obs["depth"]) == 2
         with torch.inference_mode():
-            tensors = obs_to_tensors(obs)
+            tensors = obs_to_tensors(obs, self.device)
             features, weights = self.encoder(tensors, return_attention=True)
-            index = self.q_head(features).argmax(dim=1).numpy()
+            index = self.q_head(features).argmax(dim=1).cpu().numpy()
+            if weights is not None:
+                weights = attention_to_history(weights, tensors["history_mask"]).cpu().numpy()
         if epsilon > 0.0:
             explore = self.explore_rng.random(len(index)) < epsilon
             index = np.where(explore, self.explore_rng.integers(0, len(DISCRETE_ACTIONS), len(index)), index)
         action = DISCRETE_ACTIONS[index]
-        attention = None if weights is None else attention_to_history(weights, tensors["history_mask"]).numpy()
+        attention = weights
         if single:
             action = action[0]
             attention = None if attention is None else attention[0]
@@ -137,7 +143,9 @@ class DQNAgent:
         """Restore `state_dict()`; refuses a checkpoint built for other networks."""
         mine = dataclasses.asdict(self.config)["network"]
         if state["config"]["network"] != mine:
-            raise ValueError(f"checkpoint networks {state['config']['network']} differ from this agent's {mine}")
+            raise ValueError(
+                f"checkpoint networks {state['config']['network']} differ from this agent's {mine}"
+            )
         for name in ("encoder", "q_head", "encoder_target", "q_head_target"):
             getattr(self, name).load_state_dict(state[name])
         self.optimizer.load_state_dict(state["optimizer"])

@@ -43,6 +43,10 @@ class NetworkConfig:
     san: SanConfig = field(default_factory=SanConfig)
     channels_last: bool = True
 
+    def __post_init__(self) -> None:
+        if self.use_san and self.san.history_len != self.history_len:
+            raise ValueError(f"san.history_len {self.san.history_len} != history_len {self.history_len}")
+
     @classmethod
     def from_spec(cls, spec: ObservationSpec, **overrides: object) -> NetworkConfig:
         """The config matching an observation spec (depth size, range, history length)."""
@@ -59,9 +63,14 @@ class NetworkConfig:
 class ActionScaler:
     """Raw [v m/s, w rad/s] <-> normalised [-1, 1]^2 (affine per dimension)."""
 
-    def __init__(self, low: tuple[float, float] = (V_MIN_MPS, -W_MAX_RADPS), high: tuple[float, float] = (V_MAX_MPS, W_MAX_RADPS)):
-        self.low = torch.tensor(low, dtype=torch.float32)
-        self.high = torch.tensor(high, dtype=torch.float32)
+    def __init__(
+        self,
+        low: tuple[float, float] = (V_MIN_MPS, -W_MAX_RADPS),
+        high: tuple[float, float] = (V_MAX_MPS, W_MAX_RADPS),
+        device: torch.device | str = "cpu",
+    ):
+        self.low = torch.tensor(low, dtype=torch.float32, device=device)
+        self.high = torch.tensor(high, dtype=torch.float32, device=device)
         self.half_range = (self.high - self.low) / 2.0
         self.centre = (self.high + self.low) / 2.0
 
@@ -72,7 +81,9 @@ class ActionScaler:
         return (raw - self.centre) / self.half_range
 
 
-def obs_to_tensors(obs: Mapping[str, np.ndarray | torch.Tensor], device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+def obs_to_tensors(
+    obs: Mapping[str, np.ndarray | torch.Tensor], device: torch.device | str = "cpu"
+) -> dict[str, torch.Tensor]:
     """Observation dict (numpy or torch, one obs or a batch) -> batched tensors, zero-copy where possible.
 
     Depth may be float metres (the env's) or uint8 (the replay buffer's quantisation): the encoder tells them
@@ -99,7 +110,9 @@ class Encoder(nn.Module):
         self.config = config
         self.cnn = make_depth_cnn(config.cnn, config.depth_hw)
         self.san = SelfAttentionNetwork(config.san) if config.use_san else None
-        self.out_features = self.cnn.out_features + TARGET_FEATURES + (self.san.out_features if self.san else 0)
+        self.out_features = (
+            self.cnn.out_features + TARGET_FEATURES + (self.san.out_features if self.san else 0)
+        )
         target_scale = torch.ones(TARGET_FEATURES)
         target_scale[TARGET_DEPTH] = 1.0 / config.depth_max_m
         self.register_buffer("target_scale", target_scale, persistent=False)
@@ -134,8 +147,10 @@ class Encoder(nn.Module):
 def mlp(in_features: int, hidden: int, out_features: int) -> nn.Sequential:
     """Two hidden ReLU layers, the TD3 paper's head shape."""
     return nn.Sequential(
-        nn.Linear(in_features, hidden), nn.ReLU(inplace=True),
-        nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
+        nn.Linear(in_features, hidden),
+        nn.ReLU(inplace=True),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(inplace=True),
         nn.Linear(hidden, out_features),
     )
 
@@ -179,11 +194,20 @@ class TwinCritic(nn.Module):
                 self.first.bias[i * hidden : (i + 1) * hidden] = fresh.bias
 
     def forward(self, features: torch.Tensor, action_normalised: torch.Tensor) -> torch.Tensor:
+        """(B, F) features, (B, 2) normalised actions -> (n_critics, B) Q values."""
         batch = features.shape[0]
         h = F.relu(self.first(torch.cat((features, action_normalised), dim=-1)))
         h = h.view(batch, self.n_critics, self.hidden).transpose(0, 1)  # (n, B, hidden)
         h = F.relu(torch.baddbmm(self.b2, h, self.w2))
         return torch.baddbmm(self.b3, h, self.w3).squeeze(-1)
+
+    def q1(self, features: torch.Tensor, action_normalised: torch.Tensor) -> torch.Tensor:
+        """(B,) the first critic alone (what TD3's actor loss uses), at half the cost of both."""
+        hidden = self.hidden
+        x = torch.cat((features, action_normalised), dim=-1)
+        h = F.relu(F.linear(x, self.first.weight[:hidden], self.first.bias[:hidden]))
+        h = F.relu(torch.addmm(self.b2[0], h, self.w2[0]))
+        return torch.addmm(self.b3[0], h, self.w3[0]).squeeze(-1)
 
 
 class QHead(nn.Module):

@@ -8,7 +8,8 @@ transition. So an episode of L steps costs L + 1 slots and each depth frame is s
 a (obs, next_obs) buffer.
 
 What a slot stores: the depth frame as uint8 (quantised over [0, depth_max_m]: 255 levels, a quantum of
-depth_max_m / 255 = 31.4 mm at 8 m, so the round-trip error is at most 15.7 mm; 0 stays 0 = no data), the
+depth_max_m / 255 = 31.4 mm at 8 m, so the round-trip error is at most 15.7 mm; 0 stays 0 = no data;
+about 3.9 kB a step at 48x80, 4.4 kB with `shift_px=2`, so 10^6 steps take ~4 GB), the
 7-vector `target`, and only the *newest* row of each history (`target_history[-1]`, `action_history[-1]`,
 `history_mask[-1]`). The 20-row windows are rebuilt at sample time from the preceding slots of the same
 episode; rows before the episode's start come back as zeros with mask 0. This reproduces the env's windows
@@ -105,11 +106,23 @@ class ReplayBuffer:
         self.current_step = np.zeros(n_envs, np.int64)
         self.next_episode_id = 0
         # (steps_per_env * n_envs, ...) views of the same memory: one flat index per sample is the fastest gather.
-        self._flat = {name: getattr(self, name).reshape(-1, *getattr(self, name).shape[2:]) for name in self._ARRAYS}
+        self._flat = {
+            name: getattr(self, name).reshape(-1, *getattr(self, name).shape[2:]) for name in self._ARRAYS
+        }
 
     _ARRAYS = (
-        "depth", "target", "newest_target_row", "newest_action_row", "newest_mask", "action", "reward",
-        "terminated", "truncated", "has_transition", "episode_id", "episode_step",
+        "depth",
+        "target",
+        "newest_target_row",
+        "newest_action_row",
+        "newest_mask",
+        "action",
+        "reward",
+        "terminated",
+        "truncated",
+        "has_transition",
+        "episode_id",
+        "episode_step",
     )
     _STATE = ("pos", "filled", "open_episode", "current_episode", "current_step")
 
@@ -193,7 +206,9 @@ class ReplayBuffer:
         steps = self._flat["episode_step"]
         here = slot * self.n_envs + env
         after = ((slot + 1) % self.steps_per_env) * self.n_envs + env
-        return self._flat["has_transition"][here] & (ids[after] == ids[here]) & (steps[after] == steps[here] + 1)
+        return (
+            self._flat["has_transition"][here] & (ids[after] == ids[here]) & (steps[after] == steps[here] + 1)
+        )
 
     def valid_slots(self) -> tuple[np.ndarray, np.ndarray]:
         """Every (slot, env) that `sample` may return, for tests and inspection."""

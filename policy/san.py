@@ -2,24 +2,21 @@
 
 Each of the last 20 steps is one token of 5 numbers: the target's image-plane centre u, v and its
 visibility (from `target_history`) and the action v, w taken (from `action_history`, scaled to [-1, 1]).
-Tokens are embedded, given a sinusoidal position code ("how many steps ago"), and a learned summary token
-is prepended. One multi-head self-attention layer (pre-norm, residual) over all 21 tokens lets every step
-attend to every other, which is the paper's formula softmax(QK^T / sqrt(d)) V; its outputs are
-mean-pooled over the valid tokens (the summary token included) and projected to the paper's 128
-features. Mean pooling (rather than reading the summary token alone) is what makes the history tokens'
-attention to each other count: with one layer, a summary-token readout would only ever use the summary
-token's own attention row. There is no feed-forward block after the attention: the paper describes none,
-and on 2 CPU cores it cost a third of the SAN's time for a 5-number token.
+Tokens are embedded and given a sinusoidal position code ("how many steps ago"). One multi-head
+self-attention layer (pre-norm, residual) lets every step attend to every other, which is the paper's
+formula softmax(QK^T / sqrt(d)) V; its outputs are mean-pooled over the valid steps and projected to the
+paper's 128 features. There is no feed-forward block after the attention: the paper describes none, and
+on 2 CPU cores it cost a third of the SAN's time for a 5-number token.
 
-Padding: `history_mask` is 0 for rows before the episode began. Those rows are masked as keys, so no token
-attends to them (their weight is exactly 0), their content is zeroed, and the pool skips them. The summary
-token is never masked, so at the first step of an episode, when every history row is padding, each softmax
-still has one valid key and the output is finite.
+Padding: `history_mask` is 0 for rows before the episode began. Their content is zeroed, they are masked
+as keys with a large finite negative score (so every valid query gives them a weight of exactly 0.0 in
+float32), and the pool skips them. At the first step of an episode every row is padding: the finite mask
+then gives uniform weights instead of the NaN that -inf would, the pool is empty (0), and the output is the
+same finite "no history yet" vector for every such observation.
 
-`forward(..., return_attention=True)` also returns the attention weights, (B, heads, 21, 21) with the
-summary token at index 0 (computed explicitly; without the flag the fused `scaled_dot_product_attention`
-runs instead, same numbers). `attention_to_history(weights, mask)` reduces them to what the dashboard
-draws: the share of attention each of the 20 history rows receives, averaged over heads and valid queries.
+`forward(..., return_attention=True)` also returns the attention weights, (B, heads, 20, 20), rows (queries)
+summing to 1. `attention_to_history(weights, mask)` reduces them to what the dashboard draws: the attention
+each of the 20 history rows receives, averaged over heads and valid queries (0 for padding).
 """
 
 from __future__ import annotations
@@ -28,7 +25,6 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
@@ -39,17 +35,21 @@ SAN_OUT_FEATURES = 128
 TOKEN_FEATURES = TARGET_HISTORY_FEATURES + 2
 
 
+MASKED_SCORE = -1e9
+"""Score added to padded keys: exp() of it underflows to exactly 0, yet an all-padding row stays finite."""
+
+
 @dataclass(frozen=True)
 class SanConfig:
     """SAN sizes (ours, except the 20 steps and the 128 outputs, which are the paper's).
 
-    32 dimensions carry 5 numbers per token comfortably and keep the SAN's share of a TD3 update on
-    2 CPU cores small (64 dimensions cost about 1.6x as much).
+    32 dimensions in 2 heads carry 5 numbers per token comfortably. On 2 CPU cores the SAN's cost is the
+    copies that split and merge heads, not arithmetic: 4 heads cost 1.3x and 64 dimensions 1.6x as much.
     """
 
     history_len: int = HISTORY_LEN
     model_dim: int = 32
-    heads: int = 4
+    heads: int = 2
     out_features: int = SAN_OUT_FEATURES
 
 
@@ -63,13 +63,6 @@ def sinusoidal_positions(length: int, dim: int) -> torch.Tensor:
     return table
 
 
-def normalise_actions(action_history: torch.Tensor) -> torch.Tensor:
-    """Raw [v m/s, w rad/s] -> [-1, 1] each, so the tokens' numbers share one scale."""
-    v = (action_history[..., 0] - V_MIN_MPS) * (2.0 / (V_MAX_MPS - V_MIN_MPS)) - 1.0
-    w = action_history[..., 1] * (1.0 / W_MAX_RADPS)
-    return torch.stack((v, w), dim=-1)
-
-
 class SelfAttentionNetwork(nn.Module):
     """Multi-head self-attention over the last 20 (target position, action) pairs -> 128 features."""
 
@@ -79,11 +72,18 @@ class SelfAttentionNetwork(nn.Module):
             raise ValueError("model_dim must be a multiple of heads")
         self.config = config
         dim = config.model_dim
+        # Token = [u, v, visible, v m/s, w rad/s]; the actions are scaled to [-1, 1] by one multiply-add.
+        v_span = V_MAX_MPS - V_MIN_MPS
+        self.register_buffer(
+            "token_scale", torch.tensor([1.0, 1.0, 1.0, 2.0 / v_span, 1.0 / W_MAX_RADPS]), persistent=False
+        )
+        self.register_buffer(
+            "token_offset",
+            torch.tensor([0.0, 0.0, 0.0, -1.0 - 2.0 * V_MIN_MPS / v_span, 0.0]),
+            persistent=False,
+        )
         self.embed = nn.Linear(TOKEN_FEATURES, dim)
-        self.summary_token = nn.Parameter(torch.zeros(1, 1, dim))
-        nn.init.normal_(self.summary_token, std=0.02)
-        # Position 0 is the summary token; history row i (oldest first) gets position 1 + i.
-        self.register_buffer("positions", sinusoidal_positions(config.history_len + 1, dim), persistent=False)
+        self.register_buffer("positions", sinusoidal_positions(config.history_len, dim), persistent=False)
         self.norm_attention = nn.LayerNorm(dim)
         self.qkv = nn.Linear(dim, 3 * dim)
         self.attention_out = nn.Linear(dim, dim)
@@ -98,40 +98,37 @@ class SelfAttentionNetwork(nn.Module):
         history_mask: torch.Tensor,
         return_attention: bool = False,
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-        """(B, T, 3) target rows, (B, T, 2) raw actions, (B, T) mask -> (B, 128) [, (B, heads, T+1, T+1)]."""
+        """(B, T, 3) target rows, (B, T, 2) raw actions, (B, T) mask -> (B, 128) [, (B, heads, T, T)]."""
         batch, length, _ = target_history.shape
         heads = self.config.heads
         dim = self.config.model_dim
-        valid = history_mask > 0.5
-        token_valid = torch.cat((valid.new_ones(batch, 1), valid), dim=1)  # the summary token is always valid
-        tokens = torch.cat((target_history, normalise_actions(action_history)), dim=-1)
-        # Zero the padded rows' content too, so whatever the env pads with never leaks in as a value.
-        tokens = self.embed(tokens * valid[..., None])
-        x = torch.cat((self.summary_token.expand(batch, 1, dim), tokens), dim=1) + self.positions[: length + 1]
+        head_dim = dim // heads
+        valid = (history_mask > 0.5).to(target_history.dtype)
+        tokens = torch.cat((target_history, action_history), dim=-1)
+        # Zero the padded rows' content, so whatever the env pads with never leaks in as a value.
+        tokens = torch.addcmul(self.token_offset, tokens, self.token_scale) * valid[..., None]
+        x = self.embed(tokens) + self.positions[:length]
 
-        q, k, v = self.qkv(self.norm_attention(x)).view(batch, length + 1, 3, heads, dim // heads).unbind(2)
-        q, k, v = (t.transpose(1, 2) for t in (q, k, v))  # (B, heads, T+1, head_dim)
-        key_mask = token_valid[:, None, None, :]
-        weights = None
-        if return_attention:
-            scores = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(dim // heads))
-            weights = F.softmax(scores.masked_fill(~key_mask, float("-inf")), dim=-1)
-            attended = weights @ v
-        else:
-            attended = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)
-        x = x + self.attention_out(attended.transpose(1, 2).reshape(batch, length + 1, dim))
-        pool = token_valid.to(x.dtype)[..., None]
-        pooled = (x * pool).sum(dim=1) / pool.sum(dim=1)
+        qkv = self.qkv(self.norm_attention(x)).view(batch, length, 3, heads, head_dim)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).reshape(3, batch * heads, length, head_dim).unbind(0)
+        key_score = ((1.0 - valid) * MASKED_SCORE).repeat_interleave(heads, dim=0)[:, None, :]
+        scores = torch.baddbmm(key_score, q, k.transpose(1, 2), alpha=1.0 / math.sqrt(head_dim))
+        weights = torch.softmax(scores, dim=-1)  # (B * heads, T queries, T keys)
+        attended = torch.bmm(weights, v).view(batch, heads, length, head_dim).transpose(1, 2)
+        x = x + self.attention_out(attended.reshape(batch, length, dim))
+
+        pool = valid / valid.sum(dim=1, keepdim=True).clamp_min(1.0)
+        pooled = torch.bmm(pool[:, None, :], x).squeeze(1)
         features = self.out(self.norm_out(pooled))
         if return_attention:
-            return features, weights
+            return features, weights.view(batch, heads, length, length)
         return features
 
 
 def attention_to_history(weights: torch.Tensor, history_mask: torch.Tensor) -> torch.Tensor:
-    """(B, heads, T+1, T+1) weights -> (B, T): attention each history row receives, mean over heads and the
-    valid queries (the summary token included). Padded rows get 0; the rest of each query's unit of
-    attention went to the summary token."""
-    query_valid = torch.cat((history_mask.new_ones(history_mask.shape[0], 1), (history_mask > 0.5).to(weights.dtype)), 1)
-    per_query = weights.mean(dim=1)[:, :, 1:]  # (B, T+1 queries, T keys)
-    return (per_query * query_valid[..., None]).sum(dim=1) / query_valid.sum(dim=1, keepdim=True)
+    """(B, heads, T, T) weights -> (B, T): the attention each history row receives, averaged over heads and
+    over the valid queries; 0 for padding rows (and for every row when the whole history is padding)."""
+    valid = (history_mask > 0.5).to(weights.dtype)
+    per_query = weights.mean(dim=1)  # (B, T queries, T keys)
+    received = (per_query * valid[:, :, None]).sum(dim=1) / valid.sum(dim=1, keepdim=True).clamp_min(1.0)
+    return received * valid

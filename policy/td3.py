@@ -72,25 +72,30 @@ def frozen_copy(module: torch.nn.Module) -> torch.nn.Module:
     return target
 
 
-def batch_to_tensors(batch: Mapping[str, object]) -> dict[str, object]:
-    """A replay-buffer sample (numpy) -> tensors, zero-copy."""
-    out: dict[str, object] = {"obs": obs_to_tensors(batch["obs"]), "next_obs": obs_to_tensors(batch["next_obs"])}
+def batch_to_tensors(batch: Mapping[str, object], device: torch.device | str = "cpu") -> dict[str, object]:
+    """A replay-buffer sample (numpy) -> tensors on `device` (zero-copy on the CPU)."""
+    out: dict[str, object] = {
+        "obs": obs_to_tensors(batch["obs"], device),
+        "next_obs": obs_to_tensors(batch["next_obs"], device),
+    }
     for key in ("action", "reward", "discount"):
-        out[key] = torch.as_tensor(batch[key]).float()
+        out[key] = torch.as_tensor(batch[key], device=device).float()
     return out
 
 
 class TD3Agent:
     """Encoder + actor + twin critics, their targets and optimisers (module docstring)."""
 
-    def __init__(self, config: TD3Config = TD3Config()):
+    def __init__(self, config: TD3Config = TD3Config(), device: torch.device | str = "cpu"):
+        """`device` "cuda" is for the paper CNN; the default CNN is sized for the CPU."""
         self.config = config
+        self.device = torch.device(device)
         with torch.random.fork_rng(devices=[]):  # seeded init without disturbing the caller's RNG
             torch.manual_seed(config.seed)
-            self.encoder = Encoder(config.network)
+            self.encoder = Encoder(config.network).to(self.device)
             features = self.encoder.out_features
-            self.actor = Actor(features, config.network.hidden)
-            self.critic = TwinCritic(features, config.network.hidden)
+            self.actor = Actor(features, config.network.hidden).to(self.device)
+            self.critic = TwinCritic(features, config.network.hidden).to(self.device)
         self.encoder_target = frozen_copy(self.encoder)
         self.actor_target = frozen_copy(self.actor)
         self.critic_target = frozen_copy(self.critic)
@@ -98,14 +103,14 @@ class TD3Agent:
             [*self.encoder.parameters(), *self.critic.parameters()], lr=config.critic_lr, fused=True
         )
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, fused=True)
-        self.scaler = ActionScaler()
-        self.noise = torch.Generator().manual_seed(config.seed + 1)
+        self.scaler = ActionScaler(device=self.device)
+        self.noise = torch.Generator(device=self.device).manual_seed(config.seed + 1)
         self.updates = 0
 
     # ---------------------------------------------------------------- learning
 
     def _gaussian(self, shape: Iterable[int], std: float) -> torch.Tensor:
-        return torch.randn(tuple(shape), generator=self.noise) * std
+        return torch.randn(tuple(shape), generator=self.noise, device=self.device) * std
 
     def smoothed_target_action(self, next_features: torch.Tensor) -> torch.Tensor:
         """Target-policy smoothing: target actor + N(0, policy_noise) clipped to +-noise_clip, in [-1, 1]."""
@@ -115,7 +120,7 @@ class TD3Agent:
 
     def update(self, batch: Mapping[str, object]) -> dict[str, float]:
         """One TD3 step on a replay-buffer sample; returns the losses (actor_loss only on delayed steps)."""
-        data = batch_to_tensors(batch)
+        data = batch_to_tensors(batch, self.device)
         features, stats = self.critic_update(data)
         self.updates += 1
         if self.updates % self.config.policy_delay == 0:
@@ -137,12 +142,16 @@ class TD3Agent:
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
-        stats = {"critic_loss": critic_loss.item(), "q1": q[0].mean().item(), "target_q": target_q.mean().item()}
+        stats = {
+            "critic_loss": critic_loss.item(),
+            "q1": q[0].mean().item(),
+            "target_q": target_q.mean().item(),
+        }
         return features, stats
 
     def actor_update(self, features: torch.Tensor) -> dict[str, float]:
         """Step 3a: maximise Q1(f, actor(f)) over the actor head only; `features` come in detached."""
-        actor_loss = -self.critic(features, self.actor(features))[0].mean()
+        actor_loss = -self.critic.q1(features, self.actor(features)).mean()
         actor_params = list(self.actor.parameters())
         # Gradients for the actor only: the critic's parameters are not the actor loss's to change.
         grads = torch.autograd.grad(actor_loss, actor_params)
@@ -169,16 +178,18 @@ class TD3Agent:
         receives in the SAN ((20,) or (N, 20), see `policy.san.attention_to_history`; None without SAN),
         for the dashboard.
         """
-        tensors = obs_to_tensors(obs)
+        tensors = obs_to_tensors(obs, self.device)
         single = np.ndim(obs["depth"]) == 2
         with torch.inference_mode():
             features, weights = self.encoder(tensors, return_attention=True)
             action = self.actor(features)
             if noise_std > 0.0:
                 action = action + self._gaussian(action.shape, noise_std)
-            raw = self.scaler.to_raw(action.clamp(-1.0, 1.0)).numpy()
+            raw = self.scaler.to_raw(action.clamp(-1.0, 1.0)).cpu().numpy()
+            if weights is not None:
+                weights = attention_to_history(weights, tensors["history_mask"]).cpu().numpy()
         raw = np.clip(raw, ACTION_LOW, ACTION_HIGH)
-        attention = None if weights is None else attention_to_history(weights, tensors["history_mask"]).numpy()
+        attention = weights
         if single:
             raw = raw[0]
             attention = None if attention is None else attention[0]
@@ -206,7 +217,9 @@ class TD3Agent:
         """Restore `state_dict()`; refuses a checkpoint built for other networks."""
         mine = dataclasses.asdict(self.config)["network"]
         if state["config"]["network"] != mine:
-            raise ValueError(f"checkpoint networks {state['config']['network']} differ from this agent's {mine}")
+            raise ValueError(
+                f"checkpoint networks {state['config']['network']} differ from this agent's {mine}"
+            )
         for name in ("encoder", "actor", "critic", "encoder_target", "actor_target", "critic_target"):
             getattr(self, name).load_state_dict(state[name])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
@@ -240,7 +253,9 @@ def synthetic_buffer(steps: int = 2000, seed: int = 0, network: NetworkConfig | 
         if step == 0:
             mask[-1] = 1.0
         return {
-            "depth": rng.uniform(0.0, spec.depth_max_m, (spec.depth_height, spec.depth_width)).astype(np.float32),
+            "depth": rng.uniform(0.0, spec.depth_max_m, (spec.depth_height, spec.depth_width)).astype(
+                np.float32
+            ),
             "target": rng.uniform(0.0, 1.0, 7).astype(np.float32),
             "target_history": rng.uniform(-1.0, 1.0, (length, 3)).astype(np.float32),
             "action_history": rng.uniform(-1.0, 1.0, (length, 2)).astype(np.float32),
@@ -253,8 +268,14 @@ def synthetic_buffer(steps: int = 2000, seed: int = 0, network: NetworkConfig | 
         step += 1
         next_obs = observation(step)
         truncated = step == 100
-        buffer.add(obs, rng.uniform(ACTION_LOW, ACTION_HIGH).astype(np.float32), float(rng.normal()),
-                   bool(rng.random() < 0.01), truncated, next_obs)
+        buffer.add(
+            obs,
+            rng.uniform(ACTION_LOW, ACTION_HIGH).astype(np.float32),
+            float(rng.normal()),
+            bool(rng.random() < 0.01),
+            truncated,
+            next_obs,
+        )
         if not buffer.open_episode[0] or i == steps - 1:
             step = 0
             next_obs = observation(0)
@@ -303,7 +324,9 @@ def bench_td3_updates(
     }
 
 
-def bench_act_latency(n_calls: int = 300, network: NetworkConfig | None = None, num_threads: int | None = 2) -> dict[str, float]:
+def bench_act_latency(
+    n_calls: int = 300, network: NetworkConfig | None = None, num_threads: int | None = 2
+) -> dict[str, float]:
     """Decision latency: one `act` on one observation dict, p50 and p99 in milliseconds."""
     if num_threads:
         torch.set_num_threads(num_threads)
@@ -324,6 +347,12 @@ def bench_act_latency(n_calls: int = 300, network: NetworkConfig | None = None, 
 
 
 if __name__ == "__main__":
-    for size in (128, 256):
-        print(bench_td3_updates(size))
-    print(bench_act_latency())
+    for threads in (1, 2):
+        for size in (128, 256):
+            result = bench_td3_updates(size, num_threads=threads)
+            print(f"threads {threads} " + " ".join(f"{k}={v:.1f}" for k, v in result.items()), flush=True)
+        latency = bench_act_latency(num_threads=threads)
+        print(
+            f"threads {threads} act latency p50 {latency['p50_ms']:.2f} ms p99 {latency['p99_ms']:.2f} ms",
+            flush=True,
+        )

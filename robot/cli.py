@@ -100,8 +100,15 @@ def eval_cmd(
     from sim.world import WorldConfig
 
     _scenario_or_exit(scenario)
-    if policy != "scripted" and not Path(policy).is_file():
-        _fail(f"policy {policy}: no such checkpoint file (use 'scripted' for the baseline controller)")
+    if policy != "scripted":
+        from policy.checkpoint import CheckpointError, load_agent
+
+        if not Path(policy).is_file():
+            _fail(f"policy {policy}: no such checkpoint file (use 'scripted' for the baseline controller)")
+        try:
+            load_agent(policy)
+        except CheckpointError as exc:
+            _fail(str(exc))
     env_kwargs = {}
     if not noise:
         env_kwargs["camera"] = D435Config().noiseless()

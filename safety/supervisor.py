@@ -398,7 +398,9 @@ class SafetySupervisor:
         inside_stop = range_m is not None and range_m <= stop_distance + CLOCK_EPS_S
         # The command must be stoppable too: at its speed (if faster) the range must still lie beyond.
         candidate_stop = cfg.stop_distance_m(max(speed, candidate.v_mps if candidate else 0.0))
-        candidate_unstoppable = range_m is not None and range_m <= candidate_stop + CLOCK_EPS_S
+        candidate_unstoppable = (
+            candidate is not None and range_m is not None and range_m <= candidate_stop + CLOCK_EPS_S
+        )
 
         start = self._episode_start_s
         elapsed = now - start if start is not None else None

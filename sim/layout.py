@@ -92,7 +92,20 @@ def _path_point(rng, robot, target, lateral_low, lateral_high, along=(0.25, 0.8)
 
 
 def sample_layout(scenario: Scenario, rng: np.random.Generator, obstacle_count: int | None = None) -> Layout:
-    """Draw one episode's placement; `obstacle_count` overrides the scenario's (curriculum)."""
+    """Draw one episode's placement; `obstacle_count` overrides the scenario's (curriculum).
+
+    When the obstacles do not fit around one robot/target draw (a short path in a crowded crossing scenario),
+    the whole layout is drawn again.
+    """
+    for _attempt in range(100):
+        layout = _try_layout(scenario, rng, obstacle_count)
+        if layout is not None:
+            return layout
+    count = scenario.obstacles.count if obstacle_count is None else obstacle_count
+    raise RuntimeError(f"scenario {scenario.name}: cannot place {count} obstacles clear of the robot and target")
+
+
+def _try_layout(scenario: Scenario, rng: np.random.Generator, obstacle_count: int | None) -> Layout | None:
     robot, yaw, target = _robot_and_target(rng, scenario)
     obs = scenario.obstacles
     count = obs.count if obstacle_count is None else obstacle_count
@@ -100,7 +113,7 @@ def sample_layout(scenario: Scenario, rng: np.random.Generator, obstacle_count: 
     radius = obs.radius_m
     placed: list[np.ndarray] = []
     for i in range(count):
-        for _attempt in range(500):
+        for _attempt in range(200):
             if obs.motion == "crossing":
                 xy = _path_point(rng, robot, target, 0.0, obs.crossing_amplitude_m)
             elif obs.motion == "ped_standing" or (obs.motion in ("ped_crossing", "ped_toward") and not moving[i]):
@@ -126,6 +139,6 @@ def sample_layout(scenario: Scenario, rng: np.random.Generator, obstacle_count: 
             placed.append(xy)
             break
         else:
-            raise RuntimeError(f"scenario {scenario.name}: cannot place obstacle {i + 1} of {count}")
+            return None
     obstacle_xy = np.array(placed, dtype=float).reshape(count, 2)
     return Layout(robot_xy=robot, robot_yaw=yaw, target_xy=target, obstacle_xy=obstacle_xy)

@@ -30,6 +30,7 @@ import statistics
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 _TINY = 1e-300
@@ -60,8 +61,12 @@ def _i8(values) -> np.ndarray:
 class PrismScene:
     """Everything the depth camera can see, as plain arrays the simulator updates in place each step.
 
-    Moving an obstacle is `scene.cyl_xy[i] = (x, y)`; nothing needs rebuilding. The camera must not be inside a
-    prism (it may be above a low one). Labels are caller-chosen int8 values, 0 reserved for "nothing hit".
+    Moving an obstacle is `scene.cyl_xy[i] = (x, y)`; nothing needs rebuilding. Update the arrays in place
+    (`scene.cyl_height[:] = ...`), never rebind them: the heights, the labels and the box corners are views
+    into shared arrays (one array of heights for all prisms, ...), so no frame has to concatenate them. The
+    number of cylinders and boxes is fixed per scene (make a new scene for a new layout). The camera must not
+    be inside a prism (it may be above a low one). Labels are caller-chosen int8 values, 0 reserved for
+    "nothing hit".
     """
 
     cyl_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
@@ -92,6 +97,14 @@ class PrismScene:
             raise ValueError("box arrays must all have the same length")
         if self.cone is not None:
             self.cone.base_xy = np.asarray(self.cone.base_xy, dtype=np.float64).reshape(2)
+        # One array of heights and one of labels for all prisms, cylinders first; the per-kind fields become
+        # views into them, so in-place updates reach both.
+        self.prism_height = np.concatenate((self.cyl_height, self.box_height))
+        self.prism_label = np.concatenate((self.cyl_label, self.box_label))
+        self.cyl_height, self.box_height = self.prism_height[:n], self.prism_height[n:]
+        self.cyl_label, self.box_label = self.prism_label[:n], self.prism_label[n:]
+        self.box_faces = np.concatenate((self.box_min, self.box_max))  # box_min, box_max: views into it
+        self.box_min, self.box_max = self.box_faces[:m], self.box_faces[m:]
 
 
 @dataclass
@@ -121,35 +134,40 @@ class _Grid:
         step = (x[-1] - x[0]) / (len(x) - 1) if len(x) > 1 else 0.0
         self.uniform = len(x) > 1 and bool(np.allclose(np.diff(x), step, rtol=1e-9, atol=0.0))
         # count(x < q) = ceil((q - x0) / step) = ceil(q * scale + shift), clipped to [0, size].
-        self.scale = 1.0 / step if self.uniform else 0.0
-        self.shift = -x[0] * self.scale
+        self.scale = float(1.0 / step) if self.uniform else 0.0  # Python floats: fast scalar maths
+        self.shift = float(-x[0] * self.scale)
+        self.first, self.last = float(x[0]), float(x[-1])
 
     def below(self, q: np.ndarray) -> np.ndarray:
         """count(x < q) per element. One binary-search call for few queries, else the closed form (which
         overwrites q)."""
         if not self.uniform or q.size < _SEARCH_MAX:
-            return np.searchsorted(self.x, q)
+            return self.x.searchsorted(q)
         q *= self.scale
         q += self.shift
-        return np.clip(np.ceil(q, out=q), 0, self.size, out=q).astype(np.int64)
+        np.maximum(np.ceil(q, out=q), 0.0, out=q)
+        return np.minimum(q, self.size, out=q).astype(np.int64)
 
     def upto(self, q: np.ndarray) -> np.ndarray:
         """count(x <= q) per element (like below)."""
         if not self.uniform or q.size < _SEARCH_MAX:
-            return np.searchsorted(self.x, q, side="right")
+            return self.x.searchsorted(q, side="right")
         q *= self.scale
         q += self.shift + 1.0
-        return np.clip(np.floor(q, out=q), 0, self.size, out=q).astype(np.int64)
+        np.maximum(np.floor(q, out=q), 0.0, out=q)
+        return np.minimum(q, self.size, out=q).astype(np.int64)
 
     def below_scalar(self, q: float) -> int:
-        if not self.uniform or not math.isfinite(q):
+        x = q * self.scale + self.shift
+        if not self.uniform or not math.isfinite(x):
             return int(np.searchsorted(self.x, q))
-        return min(max(math.ceil(q * self.scale + self.shift), 0), self.size)
+        return min(max(math.ceil(x), 0), self.size)
 
     def upto_scalar(self, q: float) -> int:
-        if not self.uniform or not math.isfinite(q):
+        x = q * self.scale + self.shift
+        if not self.uniform or not math.isfinite(x):
             return int(np.searchsorted(self.x, q, side="right"))
-        return min(max(math.floor(q * self.scale + self.shift) + 1, 0), self.size)
+        return min(max(math.floor(x) + 1, 0), self.size)
 
 
 class CameraRays:
@@ -167,20 +185,60 @@ class CameraRays:
             raise ValueError("u and v must be strictly increasing (columns left to right, rows top down)")
         self.width, self.height = len(self.u), len(self.v)
         self.dd = 1.0 + self.u * self.u  # squared length of each column's horizontal direction
+        self.dd_row = self.dd[None, :]
         self.v2 = self.v * self.v
         self.inv_v = np.full(self.height, _INF)  # 1 / v for rays going down, inf for the others
         down = self.v > 0
         self.inv_v[down] = 1.0 / self.v[down]
         self.ones = np.ones(self.width)
+        self.column = np.arange(self.width)
+        self.u_list = self.u.tolist()
         self.one_u = np.stack((self.ones, self.u))  # (2, W): dirs = rotation @ one_u
         self.rows = _Grid(self.v)
+        # Without a row at v = 0 exactly, a column that misses everything (t = inf) gets its nearest object's
+        # top row count(v < -0) equal to its floor line count(v <= 0): an empty run, no special case needed.
+        self.zero_row = bool(np.any(self.v == 0.0))
         self.columns = _Grid(self.u)
         self._scratch: dict[tuple, tuple[np.ndarray | None, ...]] = {}
+        self._profile_key: tuple[float, int] | None = None
+        self._profile = self.inv_v
+        self._cone_key: tuple[float, float, float, float] | None = None
+        self._cone_rows: tuple[np.ndarray, ...] = ()
 
     @classmethod
     def pinhole(cls, width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> CameraRays:
         """Rays through the pixel centres of a pinhole camera: u = (c + 0.5 - cx) / fx, v likewise."""
         return cls((np.arange(width) + 0.5 - cx) / fx, (np.arange(height) + 0.5 - cy) / fy)
+
+    def floor_profile(self, cam_z: float, floor_row: int) -> np.ndarray:
+        """Per row (float32): the floor's depth cam_z / v on rows that meet it within range, inf on the others.
+        Kept for the last camera height (constant in training)."""
+        if self._profile_key != (cam_z, floor_row):
+            profile = np.multiply(cam_z, self.inv_v, dtype=np.float32)
+            profile[:floor_row] = _INF
+            self._profile, self._profile_key = profile, (cam_z, floor_row)
+        return self._profile
+
+    def cone_rows(
+        self, cam_z: float, radius: float, height: float, max_range: float
+    ) -> tuple[np.ndarray, ...]:
+        """Per-row (H, 1) terms of the ray-cone quadratic, k^2 v^2 and k^2 w0 v (k = R / H, w0 = H - cam_z),
+        and the ray parameters [t_min, t_max] between which the ray is above the floor, below the apex height
+        and within range. Cached for the last arguments (constant in training)."""
+        key = (cam_z, radius, height, max_range)
+        if self._cone_key != key:
+            v = self.v
+            down, up = v > 0, v < 0
+            w0 = height - cam_z
+            k2 = (radius / height) ** 2
+            t_min = np.zeros(self.height)
+            t_min[down] = np.maximum(-w0 / v[down], 0.0)  # below the apex height from t_min on
+            t_max = np.full(self.height, float(max_range) if w0 >= 0 else -1.0)  # v = 0: z stays cam_z
+            t_max[down] = np.minimum(cam_z / v[down], max_range)  # above the floor until t_max
+            t_max[up] = np.minimum(w0 / -v[up], max_range)  # below the apex height until t_max
+            rows = (k2 * self.v2, (k2 * w0) * v, t_min, t_max)
+            self._cone_rows, self._cone_key = tuple(x[:, None] for x in rows), key
+        return self._cone_rows
 
     def run_buffers(self, n_obj: int, floor_label: int, with_index: bool) -> tuple[np.ndarray | None, ...]:
         """Per-column run arrays (see _paint_below_tops) whose constant entries are set once, reused."""
@@ -212,14 +270,14 @@ def _cylinder_entries(scene: PrismScene, cam_xy, dirs, dd, t_in, miss, t_out) ->
     c += rel_y * rel_y
     c -= scene.cyl_radius * scene.cyl_radius
     c = c[:, None]
-    b = np.dot(rel, dirs)
+    b = rel @ dirs
     disc = b * b
-    disc -= c * dd
+    disc -= c @ dd  # outer product as a rank-1 matmul: cheaper than broadcasting at this size
     np.less(disc, 0.0, out=miss)
     np.maximum(disc, 0.0, out=disc)
     far = np.sqrt(disc, out=disc)
     far += b  # dd * t_out
-    miss |= far <= 0.0
+    # A footprint wholly behind (far <= 0, then c > 0) gets t_in = c / 1e-300, beyond any max_range: a miss.
     np.maximum(far, _TINY, out=far)
     np.divide(c, far, out=t_in)
     if t_out is not None:
@@ -229,13 +287,14 @@ def _cylinder_entries(scene: PrismScene, cam_xy, dirs, dd, t_in, miss, t_out) ->
 def _box_entries(scene: PrismScene, cam_xy, dirs, t_in, miss, t_out) -> None:
     """Write the slab-test entry (and exit) parameters of each column's ray into each box footprint, and
     whether it misses it (exit before entry, or behind the camera)."""
-    lo = scene.box_min - cam_xy
-    hi = scene.box_max - cam_xy
-    inv = np.where(dirs == 0.0, _TINY, dirs)  # 1 / 1e-300 keeps the slab test finite: no NaN
-    np.divide(1.0, inv, out=inv)
-    inv_x, inv_y = inv[0], inv[1]
-    x0, x1 = lo[:, :1] * inv_x, hi[:, :1] * inv_x
-    y0, y1 = lo[:, 1:] * inv_y, hi[:, 1:] * inv_y
+    m = len(scene.box_min)
+    faces = scene.box_faces - cam_xy  # (2M, 2): the x and y face offsets of every box, from the camera
+    if 0.0 in dirs:  # a column parallel to an axis: 1 / 1e-300 keeps the slab test finite (no NaN)
+        dirs = np.where(dirs == 0.0, _TINY, dirs)
+    inv = 1.0 / dirs
+    at_x = faces[:, :1] * inv[0]
+    at_y = faces[:, 1:] * inv[1]
+    x0, x1, y0, y1 = at_x[:m], at_x[m:], at_y[:m], at_y[m:]
     enter = np.maximum(np.minimum(x0, x1), np.minimum(y0, y1), out=t_in)
     leave = np.minimum(np.maximum(x0, x1, out=x0), np.maximum(y0, y1, out=y0), out=x1)
     np.less(leave, np.maximum(enter, _TINY, out=y1), out=miss)
@@ -260,19 +319,25 @@ def render_depth(
     cam_xy = np.array((cam_x, cam_y))
     cos_yaw, sin_yaw = math.cos(cam_yaw), math.sin(cam_yaw)
     # Horizontal world direction of every column's rays (2, W): forward + u * right.
-    dirs = np.dot(np.array(((cos_yaw, sin_yaw), (sin_yaw, -cos_yaw))), rays.one_u)
+    dirs = np.array(((cos_yaw, sin_yaw), (sin_yaw, -cos_yaw))) @ rays.one_u
 
     n_cyl, n_box = len(scene.cyl_xy), len(scene.box_min)
     n_all = n_cyl + n_box
-    obj_height = np.concatenate((scene.cyl_height, scene.box_height))
+    obj_height = scene.prism_height
     # Top caps can only be seen from above them; the usual camera is below every top.
-    see_caps = n_all > 0 and cam_z > obj_height.min()
+    see_caps = n_all > 0 and cam_z > np.minimum.reduce(obj_height)
     t_in = np.empty((n_all, rays.width))
     miss = np.empty((n_all, rays.width), bool)
     t_out = np.empty((n_all, rays.width)) if see_caps else None
     if n_cyl:
         _cylinder_entries(
-            scene, cam_xy, dirs, rays.dd, t_in[:n_cyl], miss[:n_cyl], None if t_out is None else t_out[:n_cyl]
+            scene,
+            cam_xy,
+            dirs,
+            rays.dd_row,
+            t_in[:n_cyl],
+            miss[:n_cyl],
+            None if t_out is None else t_out[:n_cyl],
         )
     if n_box:
         _box_entries(
@@ -284,8 +349,8 @@ def render_depth(
     t_in[miss] = _INF
 
     # Objects that no column sees cost nothing further.
-    obj_label = np.concatenate((scene.cyl_label, scene.box_label))
-    obj_index = np.flatnonzero(np.dot(1.0 / t_in, rays.ones))  # 1 / inf = 0 for misses
+    obj_label = scene.prism_label
+    obj_index = ((1.0 / t_in) @ rays.ones).nonzero()[0]  # 1 / inf = 0 for misses
     if len(obj_index) < n_all:
         t_in, obj_height, obj_label = t_in[obj_index], obj_height[obj_index], obj_label[obj_index]
         if t_out is not None:
@@ -311,13 +376,6 @@ def render_depth(
     return DepthFrame(depth, label, visible, unoccluded, index)
 
 
-def _floor_profile(rays: CameraRays, cam_z: float, floor_row: int, dtype=np.float32) -> np.ndarray:
-    """Per row: the floor's depth cam_z / v on rows that meet it within range, inf on the others."""
-    profile = np.multiply(cam_z, rays.inv_v, dtype=dtype)
-    profile[:floor_row] = _INF
-    return profile
-
-
 def _paint_below_tops(rays, cam_z, t_in, obj_height, obj_label, obj_cyl, floor_row, floor_label):
     """The usual case: the camera is below every prism's top, so no top cap can be seen. t_in: (n, W).
 
@@ -331,33 +389,36 @@ def _paint_below_tops(rays, cam_z, t_in, obj_height, obj_label, obj_cyl, floor_r
     bounds, run_t, run_label, run_index = rays.run_buffers(n, floor_label, obj_cyl is not None)
     if n:
         if n > 1:
-            order = np.argsort(t_in, axis=0, kind="stable")
-            t_sorted = np.take_along_axis(t_in, order, axis=0) if width * n > 4096 else np.sort(t_in, axis=0)
+            order = t_in.argsort(axis=0, kind="stable")
+            t_sorted = t_in.ravel()[order * width + rays.column]
         else:
             order = np.zeros((1, width), np.intp)
             t_sorted = t_in
-        top = rays.rows.below(np.take(cam_z - obj_height, order) / t_sorted)
+        top = rays.rows.below((cam_z - obj_height).take(order) / t_sorted)
         first_top = np.minimum.accumulate(top, axis=0)
         nearest = t_sorted[0]
-        floor_line = np.where(nearest < _INF, rays.rows.upto(cam_z / nearest), first_top[0])
+        floor_line = rays.rows.upto(cam_z / nearest)
+        if rays.zero_row:  # a row with v = 0 exactly: a column that hits nothing must not give it a run
+            floor_line = np.where(nearest < _INF, floor_line, first_top[0])
         bounds[:, 1 : n + 1] = first_top[::-1].T
         run_t[:, 1 : n + 1] = t_sorted[::-1].T
-        run_label[:, 1 : n + 1] = np.take(obj_label, order[::-1]).T
+        run_label[:, 1 : n + 1] = obj_label.take(order[::-1]).T
         if run_index is not None:
-            run_index[:, 1 : n + 1] = np.take(obj_cyl, order[::-1]).T
+            run_index[:, 1 : n + 1] = obj_cyl.take(order[::-1]).T
     else:
         floor_line = 0
     bounds[:, n + 1] = floor_line
     np.maximum(floor_line, floor_row, out=bounds[:, n + 2])
     counts = (bounds[:, 1:] - bounds[:, :-1]).ravel()
 
-    col_depth = np.repeat(run_t.ravel(), counts).reshape(width, height)
-    np.minimum(col_depth, _floor_profile(rays, cam_z, floor_row), out=col_depth)
-    depth = np.ascontiguousarray(col_depth.T)
-    label = np.ascontiguousarray(np.repeat(run_label.ravel(), counts).reshape(width, height).T)
+    # The runs are column-major; cv2.transpose is a cache-blocked transpose, several times numpy's at 848x480.
+    col_depth = run_t.ravel().repeat(counts).reshape(width, height)
+    np.minimum(col_depth, rays.floor_profile(cam_z, floor_row), out=col_depth)
+    depth = cv2.transpose(col_depth)
+    label = cv2.transpose(run_label.ravel().repeat(counts).reshape(width, height))
     index = None
     if run_index is not None:
-        index = np.ascontiguousarray(np.repeat(run_index.ravel(), counts).reshape(width, height).T)
+        index = cv2.transpose(run_index.ravel().repeat(counts).reshape(width, height))
     return depth, label, index
 
 
@@ -432,7 +493,8 @@ def _paint_general(
 def _cone_block(cone: TargetCone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays: CameraRays, max_range):
     """Rows and columns of the image that can contain the cone, from its bounding cylinder (scalar maths)."""
     radius = float(cone.radius)
-    rel_x, rel_y = float(cone.base_xy[0]) - cam_x, float(cone.base_xy[1]) - cam_y
+    base_x, base_y = cone.base_xy.tolist()
+    rel_x, rel_y = base_x - cam_x, base_y - cam_y
     forward = rel_x * cos_yaw + rel_y * sin_yaw
     right = rel_x * sin_yaw - rel_y * cos_yaw
     if forward <= -radius:
@@ -450,7 +512,7 @@ def _cone_block(cone: TargetCone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays: C
         if col1 <= col0:
             return 0, 0, 0, 0
     # z-depth of a footprint point = horizontal distance / sqrt(1 + u^2), within [dist - R, dist + R].
-    u_max = max(abs(float(rays.u[col0])), abs(float(rays.u[col1 - 1])))
+    u_max = max(abs(rays.u_list[col0]), abs(rays.u_list[col1 - 1]))
     dist = math.sqrt(dist2)
     t_min = max((dist - radius) / math.sqrt(1.0 + u_max * u_max), _TINY)
     if t_min > max_range:
@@ -475,13 +537,13 @@ def _paint_cone(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays, dirs, max_ran
     row0, row1, col0, col1 = _cone_block(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays, max_range)
     if row1 <= row0 or col1 <= col0:
         return 0, 0
-    cone_h = float(cone.height)
-    k2 = (float(cone.radius) / cone_h) ** 2
+    cone_h, cone_r = float(cone.height), float(cone.radius)
+    k2 = (cone_r / cone_h) ** 2
     q0x, q0y = cam_x - float(cone.base_xy[0]), cam_y - float(cone.base_xy[1])
     w0 = cone_h - cam_z
-    vs = rays.v[row0:row1, None]
-    a = rays.dd[col0:col1] - k2 * rays.v2[row0:row1, None]
-    b = np.dot((q0x, q0y), dirs[:, col0:col1]) - (k2 * w0) * vs
+    k2v2, k2w0v, t_min, t_max = (x[row0:row1] for x in rays.cone_rows(cam_z, cone_r, cone_h, max_range))
+    a = rays.dd[col0:col1] - k2v2
+    b = np.array((q0x, q0y)) @ dirs[:, col0:col1] - k2w0v
     c = q0x * q0x + q0y * q0y - k2 * w0 * w0
     disc = b * b
     disc -= a * c
@@ -489,8 +551,8 @@ def _paint_cone(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays, dirs, max_ran
     np.maximum(disc, 0.0, out=disc)
     sq = np.sqrt(disc, out=disc)
     if c > 0.0:
+        # den <= 0 (entry behind) gives t = c / 1e-300, beyond t_max below: rejected.
         den = np.subtract(sq, b, out=sq)
-        real &= den > 0.0
         t = np.divide(c, np.maximum(den, _TINY, out=den), out=den)
     else:
         q = -(b + np.copysign(sq, b))
@@ -498,15 +560,14 @@ def _paint_cone(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays, dirs, max_ran
         a[a == 0.0] = _TINY
         roots = np.stack((q / a, c / q))
         roots[(roots <= 0.0) | ~real] = _INF
-        z = cam_z - vs * np.minimum(roots, 1e300)
+        z = cam_z - rays.v[row0:row1, None] * np.minimum(roots, 1e300)
         roots[(z < 0.0) | (z > cone_h)] = _INF
         t = roots.min(axis=0)
         real = t < _INF
         t[~real] = 0.0
-    vt = vs * t  # = cam_z - z
-    ok = real & (vt <= cam_z) & (vt >= -w0)
-    if math.hypot(q0x, q0y) + cone.radius > max_range:
-        ok &= t <= max_range
+    # On the real cone 0 <= z = cam_z - v t <= H, and within range: per row, t in [t_min, t_max].
+    ok = real & (t >= t_min)
+    ok &= t <= t_max
     block = depth[row0:row1, col0:col1]
     nearest = ok & (t < block)
     np.copyto(block, t, where=nearest, casting="same_kind")
@@ -592,27 +653,19 @@ class MujocoReference:
         self.model.geom_pos[ids, :2] = self.scene.cyl_xy
         self._mujoco.mj_forward(self.model, self.data)
 
-    def render(self, cam_xyz, cam_yaw: float, rays: CameraRays, max_range: float, vec=None):
-        """Depth (H, W) float64 (inf = nothing within max_range) and labels, by one mj_multiRay call."""
-        if vec is None:
-            vec = camera_ray_directions(cam_yaw, rays)
-        n = len(vec)
-        geom_id = np.empty(n, np.int32)
-        dist = np.empty(n)
+    def cast(self, cam_xyz, vec: np.ndarray, geom_id: np.ndarray, dist: np.ndarray, max_range: float) -> None:
+        """The bare mj_multiRay call: first geom id (-1: none) and ray parameter for each direction."""
         self._mujoco.mj_multiRay(
-            self.model,
-            self.data,
-            np.asarray(cam_xyz, np.float64),
-            vec.ravel(),
-            None,
-            1,
-            -1,
-            geom_id,
-            dist,
-            None,
-            n,
-            max_range * 10.0,
-        )
+            self.model, self.data, np.asarray(cam_xyz, np.float64), vec.ravel(), None, 1, -1, geom_id, dist,
+            None, len(vec), max_range * 10.0,
+        )  # fmt: skip
+
+    def render(self, cam_xyz, cam_yaw: float, rays: CameraRays, max_range: float):
+        """Depth (H, W) float64 (inf = nothing within max_range) and labels, as render_depth reports them."""
+        vec = camera_ray_directions(cam_yaw, rays)
+        geom_id = np.empty(len(vec), np.int32)
+        dist = np.empty(len(vec))
+        self.cast(cam_xyz, vec, geom_id, dist, max_range)
         miss = (geom_id < 0) | (dist > max_range)
         shape = (rays.height, rays.width)
         depth = np.where(miss, np.inf, dist).reshape(shape)
@@ -710,8 +763,11 @@ def bench_prism_depth(repeats: int = 300, reference_repeats: int = 60, seed: int
             def ours(cam, yaw, _, scene=scene, rays=rays):
                 render_depth(scene, cam, yaw, rays, 8.0)
 
-            def theirs(cam, yaw, vec, reference=reference, rays=rays):
-                reference.render(cam, yaw, rays, 8.0, vec)
+            geom_id = np.empty(rays.width * rays.height, np.int32)
+            dist = np.empty(rays.width * rays.height)
+
+            def theirs(cam, yaw, vec, reference=reference, geom_id=geom_id, dist=dist):
+                reference.cast(cam, vec, geom_id, dist, 8.0)
 
             def directions(cam, yaw, rays=rays):
                 return camera_ray_directions(yaw, rays)

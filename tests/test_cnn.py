@@ -50,7 +50,7 @@ def test_paper_cnn_shapes_and_parameter_count() -> None:
 def test_default_cnn_shapes() -> None:
     cnn = make_depth_cnn("default", (48, 80))
     assert isinstance(cnn, DefaultDepthCnn)
-    assert cnn.grid_chw == (32, 6, 10)
+    assert cnn.grid_chw == (64, 3, 5)
     out = cnn(torch.rand(5, 1, 48, 80))
     assert out.shape == (5, DEFAULT_FEATURES)
     assert torch.isfinite(out).all()

@@ -49,9 +49,10 @@ def test_discrete_action_set_spans_the_box() -> None:
 def test_double_dqn_target_by_hand(buffer) -> None:
     """y = r + discount * Q_target(s', argmax_a Q_online(s', a)), not the max of Q_target."""
     agent = DQNAgent()
+    noise = torch.Generator().manual_seed(0)
     with torch.no_grad():  # the target head now disagrees with the online head everywhere
         for p in agent.q_head_target.parameters():
-            p.add_(torch.randn_like(p) * 0.5)
+            p.add_(torch.randn(p.shape, generator=noise) * 0.5)
     batch = buffer.sample(32)
     data = batch_to_tensors(batch)
     with torch.no_grad():

@@ -250,3 +250,18 @@ def test_bench_reports_both_renderers():
     for row in results.values():
         assert row["prism_ms"] > 0 and row["multiray_ms"] > 0
         assert row["speedup"] > 1.0  # ours must beat the reference it replaces
+
+
+def test_cone_seen_from_above_its_apex():
+    # A camera above the apex and near the axis is inside the cone's upper nappe (the other root branch);
+    # a tall image (v up to 6) lets its rays reach down onto the cone.
+    scene = PrismScene(
+        cyl_xy=[(1.2, 0.4)], cyl_radius=[0.1], cyl_height=[0.24], cyl_label=[OBSTACLE],
+        cone=TargetCone(np.array((0.5, 0.0)), 0.1, 0.3, TARGET),
+    )  # fmt: skip
+    rays = CameraRays.pinhole(40, 60, 10.0, 5.0, 20.0, 30.0)
+    reference = MujocoReference(scene)
+    poses = (((0.47, 0.0, 0.45), 0.0), ((0.35, 0.0, 0.9), 0.1), ((0.52, -0.03, 0.45), 1.0), ((0.5, 0.0, 0.5), 0.3))
+    for cam, yaw in poses:
+        frame, _, ref_label = assert_matches_reference(scene, reference, np.array(cam), yaw, rays)
+        assert np.count_nonzero(ref_label == TARGET) > 20

@@ -44,7 +44,9 @@ class FakeEnvStream:
         target = self.rng.uniform(0, 1, 7).astype(np.float32)
         target[3] = self.episode / 1000.0
         target[4] = self.step_index / 1000.0
-        self.target_rows.append(np.array([target[1] * 2 - 1, target[2] * 2 - 1, float(target[0] > 0.5)], np.float32))
+        self.target_rows.append(
+            np.array([target[1] * 2 - 1, target[2] * 2 - 1, float(target[0] > 0.5)], np.float32)
+        )
         self.action_rows.append(self.last_action.copy())
         target_history = np.zeros((H, 3), np.float32)
         action_history = np.zeros((H, 2), np.float32)
@@ -53,7 +55,9 @@ class FakeEnvStream:
         target_history[H - n :] = self.target_rows[-n:]
         action_history[H - n :] = self.action_rows[-n:]
         mask[H - n :] = 1.0
-        depth = self.rng.uniform(0.2, SPEC.depth_max_m, (SPEC.depth_height, SPEC.depth_width)).astype(np.float32)
+        depth = self.rng.uniform(0.2, SPEC.depth_max_m, (SPEC.depth_height, SPEC.depth_width)).astype(
+            np.float32
+        )
         depth[self.rng.random(depth.shape) < 0.1] = 0.0
         return {
             "depth": depth,
@@ -100,7 +104,15 @@ def run_episodes(
             reward = float(rng.normal())
             rewards[(e, streams[e].episode, streams[e].step_index - 1)] = reward
             last = left == 1
-            buffer.add(obs, action, reward, last and end == "terminated", last and end == "truncated", next_obs, env_id=e)
+            buffer.add(
+                obs,
+                action,
+                reward,
+                last and end == "terminated",
+                last and end == "truncated",
+                next_obs,
+                env_id=e,
+            )
             if last and end == "open":
                 buffer.end_episode(e)
             state[e] = None if last else (next_obs, left - 1, end)
@@ -136,7 +148,13 @@ def test_n_step_sums_and_discount_by_hand(end: str) -> None:
     np.testing.assert_array_equal(batch["n_steps"], expected_steps)
     np.testing.assert_allclose(batch["discount"], expected_discount, rtol=1e-6)
     assert [tag(batch["next_obs"], i) for i in range(5)] == [(0, 3), (0, 4), (0, 5), (0, 5), (0, 5)]
-    assert list(batch["terminated"]) == [False, False, end == "terminated", end == "terminated", end == "terminated"]
+    assert list(batch["terminated"]) == [
+        False,
+        False,
+        end == "terminated",
+        end == "terminated",
+        end == "terminated",
+    ]
 
 
 def test_timeout_bootstraps_terminal_does_not() -> None:
@@ -203,7 +221,9 @@ def test_ring_wraparound_never_mixes_episodes() -> None:
         expected = records[(0, episode, step)]
         kept = batch["obs"]["history_mask"][i] > 0
         assert np.all(expected["history_mask"][kept] == 1)
-        np.testing.assert_array_equal(batch["obs"]["target_history"][i][kept], expected["target_history"][kept])
+        np.testing.assert_array_equal(
+            batch["obs"]["target_history"][i][kept], expected["target_history"][kept]
+        )
     assert (buffer.sample(64)["n_steps"] >= 1).all()
 
 
@@ -239,7 +259,9 @@ def test_save_load_round_trip_is_exact(tmp_path) -> None:
     stream.episode = 100
     first = stream.reset()
     for buf in (buffer, loaded):
-        buf.add(first, np.zeros(2, np.float32), 0.5, True, False, stream.step(np.zeros(2, np.float32)), env_id=1)
+        buf.add(
+            first, np.zeros(2, np.float32), 0.5, True, False, stream.step(np.zeros(2, np.float32)), env_id=1
+        )
     assert loaded.next_episode_id == buffer.next_episode_id
     np.testing.assert_array_equal(loaded.episode_id, buffer.episode_id)
 
@@ -276,7 +298,11 @@ def test_random_shift_is_a_small_edge_padded_crop() -> None:
         original = quantise_depth(records[(0, 0, tag(plain["obs"], i)[1])]["depth"], SPEC.depth_max_m)
         np.testing.assert_array_equal(plain["obs"]["depth"][i], original)
         padded = np.pad(original, pad, mode="edge")
-        crops = [padded[dy : dy + SPEC.depth_height, dx : dx + SPEC.depth_width] for dy in range(5) for dx in range(5)]
+        crops = [
+            padded[dy : dy + SPEC.depth_height, dx : dx + SPEC.depth_width]
+            for dy in range(5)
+            for dx in range(5)
+        ]
         matches = [k for k, crop in enumerate(crops) if np.array_equal(crop, shifted["obs"]["depth"][i])]
         assert matches, "augmented frame is not a <= 2 px shift of the stored one"
         n_shifted += 12 not in matches  # index 12 is the unshifted crop

@@ -34,24 +34,26 @@ def _inputs(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torc
 
 def test_output_and_attention_shapes_rows_sum_to_one() -> None:
     san = SelfAttentionNetwork()
-    features, weights = san(*_inputs(4), return_attention=True)
-    assert features.shape == (4, SAN_OUT_FEATURES)
-    assert weights.shape == (4, SanConfig().heads, T + 1, T + 1)
-    torch.testing.assert_close(weights.sum(dim=-1), torch.ones(4, SanConfig().heads, T + 1))
+    heads = SanConfig().heads
+    features, weights = san(*_inputs(9), return_attention=True)
+    assert features.shape == (9, SAN_OUT_FEATURES)
+    assert weights.shape == (9, heads, T, T)
+    torch.testing.assert_close(weights.sum(dim=-1), torch.ones(9, heads, T))
 
 
 def test_padded_rows_get_zero_attention() -> None:
     san = SelfAttentionNetwork()
-    target_history, action_history, mask = _inputs(6)
+    target_history, action_history, mask = _inputs(6)  # samples 0..5: 0..15 padded rows, never all
     _, weights = san(target_history, action_history, mask, return_attention=True)
-    key_padded = torch.cat((torch.zeros(6, 1, dtype=torch.bool), mask == 0), dim=1)  # summary key always valid
-    padded_weights = weights.permute(0, 3, 1, 2)[key_padded]
-    assert padded_weights.numel() > 0
-    assert (padded_weights == 0).all()
+    key_padded = (mask == 0)[:, None, None, :].expand_as(weights)
+    assert key_padded.any()
+    assert (weights[key_padded] == 0).all()  # exactly zero, from every query, in every head
+    assert (weights[~key_padded] > 0).all()
     history = attention_to_history(weights, mask)
     assert history.shape == (6, T)
     assert (history[mask == 0] == 0).all()
     assert (history[mask == 1] > 0).all()
+    torch.testing.assert_close(history.sum(dim=1), torch.ones(6))
 
 
 def test_all_padding_history_gives_finite_output() -> None:
@@ -60,9 +62,10 @@ def test_all_padding_history_gives_finite_output() -> None:
     mask = torch.zeros(3, T)
     features, weights = san(target_history, action_history, mask, return_attention=True)
     assert torch.isfinite(features).all() and torch.isfinite(weights).all()
-    # Only the summary key is valid, so every query puts all its weight on it.
-    torch.testing.assert_close(weights[..., 0], torch.ones(3, SanConfig().heads, T + 1))
-    assert torch.isfinite(san(target_history, action_history, mask)).all()  # fused path too
+    torch.testing.assert_close(weights.sum(dim=-1), torch.ones(3, SanConfig().heads, T))
+    # With no history the content is gone entirely: every sample gets the same "no history yet" vector.
+    torch.testing.assert_close(features, features[:1].expand(3, -1))
+    assert (attention_to_history(weights, mask) == 0).all()
     features.sum().backward()
     assert all(torch.isfinite(p.grad).all() for p in san.parameters() if p.grad is not None)
 
@@ -80,11 +83,33 @@ def test_padding_content_is_ignored_and_valid_rows_matter() -> None:
     assert (san(changed, action_history, mask) - base).abs().amax(dim=1).min() > 1e-4
 
 
-def test_fused_and_explicit_attention_agree() -> None:
+def test_batch_samples_are_independent() -> None:
     san = SelfAttentionNetwork()
     inputs = _inputs(8)
-    explicit, _ = san(*inputs, return_attention=True)
-    torch.testing.assert_close(san(*inputs), explicit, rtol=1e-5, atol=1e-5)
+    together = san(*inputs)
+    alone = torch.cat([san(*(x[i : i + 1] for x in inputs)) for i in range(8)])
+    torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-5)
+
+
+def test_matches_a_reference_multi_head_attention() -> None:
+    """The head split/merge is the standard one: compare with torch's MultiheadAttention on the same weights."""
+    san = SelfAttentionNetwork()
+    target_history, action_history, mask = _inputs(5)
+    dim, heads = san.config.model_dim, san.config.heads
+    reference = torch.nn.MultiheadAttention(dim, heads, batch_first=True)
+    with torch.no_grad():
+        reference.in_proj_weight.copy_(san.qkv.weight)
+        reference.in_proj_bias.copy_(san.qkv.bias)
+        reference.out_proj.weight.copy_(san.attention_out.weight)
+        reference.out_proj.bias.copy_(san.attention_out.bias)
+        valid = mask > 0.5
+        tokens = torch.cat((target_history, action_history), dim=-1)
+        tokens = (tokens * san.token_scale + san.token_offset) * valid[..., None]
+        x = san.embed(tokens) + san.positions
+        h = san.norm_attention(x)
+        attended, ref_weights = reference(h, h, h, key_padding_mask=~valid, average_attn_weights=False)
+        _, weights = san(target_history, action_history, mask, return_attention=True)
+    torch.testing.assert_close(weights, ref_weights, rtol=1e-5, atol=1e-6)
 
 
 def test_history_order_matters() -> None:

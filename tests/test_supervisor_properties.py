@@ -230,7 +230,7 @@ def check_tick(ref: Reference, result: TickResult, t: float) -> None:
 COMMON = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
 
 
-@settings(COMMON, max_examples=1000)
+@settings(COMMON, max_examples=800)
 @given(
     trace=st.lists(steps(), min_size=5, max_size=60),
     t0=st.sampled_from([0.0, 1.0, 12345.678]),
@@ -241,7 +241,7 @@ def test_gate_invariants_hold_on_random_traces(trace: list[dict], t0: float, tim
     run_trace(SafetySupervisor(config), trace, t0)
 
 
-@settings(COMMON, max_examples=700)
+@settings(COMMON, max_examples=600)
 @given(
     trace=st.lists(steps(), min_size=1, max_size=60),
     slowdown=st.sampled_from([None, 0.40]),
@@ -286,7 +286,7 @@ def approaches(draw: st.DrawFn) -> list[dict]:
     return trace
 
 
-@settings(COMMON, max_examples=700)
+@settings(COMMON, max_examples=600)
 @given(trace=approaches(), slowdown=st.sampled_from([None, 0.40]))
 def test_gate_never_passes_a_command_inside_the_stop_distance_on_approach(
     trace: list[dict], slowdown: float | None

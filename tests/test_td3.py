@@ -201,3 +201,9 @@ def test_encoder_reads_float_metres_and_buffer_uint8_alike() -> None:
 def test_bench_runs() -> None:
     result = bench_td3_updates(batch_size=32, n_updates=3, warmup=1, buffer_steps=200, num_threads=None)
     assert result["updates_per_s"] > 0
+
+
+def test_q1_is_the_first_of_the_twin_critics() -> None:
+    critic = TwinCritic(10, 16)
+    features, action = torch.randn(7, 10), torch.rand(7, 2) * 2 - 1
+    torch.testing.assert_close(critic.q1(features, action), critic(features, action)[0])

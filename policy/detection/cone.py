@@ -9,6 +9,12 @@ the top) fail these checks.
 
 A white reflective band splits a real cone's mask into stacked pieces; pieces that sit above one another and get
 narrower upwards are merged before the shape checks, and the shape is judged on their convex hull.
+
+Found on MuJoCo-rendered frames (`policy.detection.sim_eval`): a near cone cut by the image's side edge, or one
+whose lower corner is hidden behind an obstacle's or a person's edge, has one vertical side that bows the width
+profile like a ball's; such blobs are judged on their free flank alone. An occluder across a cone's middle
+leaves its tip as a separate accepted piece, which is folded back into the cone below it. And the 1-2 px tip
+that blur and opening erase is grown back into the box from the unblurred pixels.
 """
 
 from __future__ import annotations
@@ -62,6 +68,10 @@ class ConeDetectorConfig:
     tip_rows: int = 6
     """How many rows above a cone's blob its box may grow into the unblurred colour mask: the blur and the
     opening erase the 1-2 px wide tip (3 px of a 25 px cone at 5 m in MuJoCo frames); 0 disables."""
+    merge_tips: bool = True
+    """Join a small cone-shaped piece just above a cone's top to it: an occluder across the cone's middle
+    leaves its tip as a separate piece. It cannot be a second cone: seen from a camera lower than the cone's
+    tip, that tip is above the horizon while anything standing on the floor has its base below it."""
     min_score: float = 0.0
     max_candidates: int = 24
     """Only the largest colour blobs get the shape checks, which bounds the time on cluttered frames."""
@@ -122,6 +132,8 @@ class ConeDetector:
         """(box_xyxy, score) pairs, best first."""
         c = self.config
         found = [(box, r.score) for box, r in self.candidates(rgb) if r.accepted and r.score >= c.min_score]
+        if c.merge_tips:
+            found = _merge_tips(found)
         found.sort(key=lambda f: -f[1])
         return found[: c.max_detections]
 
@@ -240,6 +252,30 @@ class ConeDetector:
         )
 
 
+def _merge_tips(
+    found: list[tuple[tuple[float, float, float, float], float]],
+) -> list[tuple[tuple[float, float, float, float], float]]:
+    """Accepted boxes with every tip piece (smaller, narrower, ending at most half the body's height above
+    its top and near it sideways) folded into the body below it; the body keeps its score."""
+    by_area = sorted(found, key=lambda f: (f[0][2] - f[0][0]) * (f[0][3] - f[0][1]))
+    merged: list[list] = [[list(box), score, True] for box, score in by_area]
+    for i, tip in enumerate(merged):
+        tx0, ty0, tx1, ty1 = tip[0]
+        for body in reversed(merged[i + 1 :]):
+            if not body[2]:
+                continue
+            bx0, by0, bx1, by1 = body[0]
+            bw, bh = bx1 - bx0, by1 - by0
+            above = ty1 <= by0 + 2 and by0 - ty1 <= 0.5 * bh
+            smaller = (ty1 - ty0) < bh and (tx1 - tx0) < bw
+            beside = bx0 - 0.5 * bw <= 0.5 * (tx0 + tx1) <= bx1 + 0.5 * bw
+            if above and smaller and beside:
+                body[0] = [min(bx0, tx0), min(by0, ty0), max(bx1, tx1), max(by1, ty1)]
+                tip[2] = False
+                break
+    return [(tuple(box), score) for box, score, keep in merged if keep]  # type: ignore[misc]
+
+
 _REJECT = ShapeReport(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False)
 
 
@@ -256,7 +292,8 @@ def measure_shape(
 
     `cut_left` / `cut_right`: the blob touches that edge of the image, so its outline there is the frame's
     edge, not a flank; straightness is then judged on the other flank alone (a near cone at the side of the
-    view), and not at all when both sides are cut.
+    view), and not at all when both sides are cut. The same happens when the outline's lower part runs
+    straight down on one side only: the edge of an obstacle or a person in front of the cone.
     """
     c = config
     h, w = height, width
@@ -270,13 +307,24 @@ def measure_shape(
     taper = top_width / bottom_width if bottom_width > 0 else 1.0
     fill = hull_area / (w * h)
     solidity = mask_area / hull_area if hull_area > 0 else 0.0
-    aspect = h / w
     width_top, width_mid, width_bottom = (_band_mean(widths, f) for f in (0.1, 0.5, 0.9))
-    if cut_left or cut_right:
-        bulge = 2.0 * _free_flank_bulge(filled, cut_left, cut_right) / max(width_bottom, 1.0)
-    else:
+    cut = cut_left or cut_right
+    if not cut:
         bulge = (width_mid - 0.5 * (width_top + width_bottom)) / max(width_bottom, 1.0)
-    max_bulge = c.max_bulge + 1.5 / max(width_bottom, 1.0)
+        if bulge > c.max_bulge + 1.5 / max(width_bottom, 1.0):
+            # An occluder's edge in front of one flank leaves a vertical side: judge the other flank.
+            cut_left, cut_right = _vertical_side(filled)
+            cut = cut_left or cut_right
+    if cut:
+        bulge, base_width = _free_flank_bulge(filled, cut_left, cut_right)
+        base_width = max(base_width, float(w))
+        aspect = h / base_width
+        # One flank is a tighter test than two (a cut cone measures < 0.01), and a small dome cut at its
+        # middle looks like a half cone but for its rounded flank: the stricter bound keeps it out.
+        max_bulge = 0.5 * c.max_bulge + 1.0 / base_width
+    else:
+        aspect = h / w
+        max_bulge = c.max_bulge + 1.5 / max(width_bottom, 1.0)
     accepted = (
         taper <= c.max_taper
         and c.min_fill <= fill <= c.max_fill
@@ -302,10 +350,42 @@ def measure_shape(
     )
 
 
-def _free_flank_bulge(filled: np.ndarray, cut_left: bool, cut_right: bool) -> float:
-    """How far the uncut flank bows outwards at mid-height, in pixels (0 when both sides are cut)."""
+def _vertical_side(filled: np.ndarray) -> tuple[bool, bool]:
+    """(left, right): which side of the hull is a vertical line from 70 % to 95 % of its height while the other
+    slopes (the lowest rows are left out: a near cone's base is an ellipse that curves them).
+
+    Both False when neither or both are vertical (a box, a post): only a cone with one flank hidden behind an
+    occluder's edge has exactly one.
+    """
+    rows = filled[filled.any(axis=1)]
+    n = rows.shape[0]
+    lo, hi = int(0.7 * n), int(round(0.95 * n))
+    if hi - lo < 4:
+        return False, False
+    low = rows[lo:hi]
+    left = np.argmax(low, axis=1)
+    right = low.shape[1] - np.argmax(low[:, ::-1], axis=1)
+    left_span, right_span = int(np.ptp(left)), int(np.ptp(right))
+    left_vertical = left_span <= 1 and right_span >= 3
+    right_vertical = right_span <= 1 and left_span >= 3
+    return bool(left_vertical), bool(right_vertical)
+
+
+_FLANK_RUN_PER_WIDTH = 0.35
+"""A triangle's flank moves sideways by 0.35 of its base width between 10 % and 80 % of its height."""
+
+
+def _free_flank_bulge(filled: np.ndarray, cut_left: bool, cut_right: bool) -> tuple[float, float]:
+    """Bulge (as `measure_shape` defines it) of a blob cut on one side (by the image edge or an occluder), from
+    its free flank alone, and the base width that flank implies (for the aspect check and rounding allowance).
+
+    The flank's position at 10 %, 45 % and 80 % height: a straight flank has its 45 % point midway. The base's
+    ellipse (a near cone seen from above) curves the lowest rows, hence 80 % rather than 90 %. The cut took the
+    base width away, so it is recovered from the flank's sideways run; a ball's flank has almost no net run,
+    which makes its bulge large. (0, 0) when both sides are cut.
+    """
     if cut_left and cut_right:
-        return 0.0
+        return 0.0, 0.0
     rows = filled.any(axis=1)
     if cut_left:  # the right flank is the free one: its x grows outwards
         edge = filled.shape[1] - np.argmax(filled[:, ::-1], axis=1).astype(np.float64)
@@ -315,9 +395,10 @@ def _free_flank_bulge(filled: np.ndarray, cut_left: bool, cut_right: bool) -> fl
         sign = -1.0
     edge = edge[rows]
     if edge.size == 0:
-        return 0.0
-    top, mid, bottom = (_band_mean(edge, f) for f in (0.1, 0.5, 0.9))
-    return sign * (mid - 0.5 * (top + bottom))
+        return 0.0, 0.0
+    top, mid, low = (_band_mean(edge, f) for f in (0.1, 0.45, 0.8))
+    base_width = abs(low - top) / _FLANK_RUN_PER_WIDTH
+    return 2.0 * sign * (mid - 0.5 * (top + low)) / max(base_width, 1.0), base_width
 
 
 def _band_mean(widths: np.ndarray, fraction: float) -> float:

@@ -60,6 +60,8 @@ LIGHT_SCALES = (0.4, 0.7, 1.0, 1.3, 1.6)
 NEAR_RANGE_M = 4.0
 """The issue's recall target holds for a target within this distance and more than half visible."""
 MOSTLY_VISIBLE = 0.5
+IGNORE_BELOW_VISIBLE = 0.25
+"""Targets less visible than this are "don't care" for precision (see `summarise`)."""
 RECALL_TARGET = 0.95
 PRECISION_TARGET = 0.98
 
@@ -69,11 +71,12 @@ class SimEvalConfig:
     """Which frames to render. The full set takes about 1-2 minutes on one core; `quick()` about 10 s."""
 
     scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
-    seeds: tuple[int, ...] = (0, 1, 2)
+    seeds: tuple[int, ...] = (0, 1, 2, 3)
     distance_edges_m: tuple[float, ...] = DISTANCE_EDGES_M
-    clear_per_bin: int = 2
+    clear_per_bin: int = 3
     """Clear frames per distance bin, per scenario and seed."""
-    occluded_per_seed: int = 6
+    occluded_per_seed: int = 8
+    """Occluded frames per scenario and seed, at 0.8-4 m (an occluder needs room between camera and cone)."""
     empty_per_seed: int = 4
     light_scales: tuple[float, ...] = LIGHT_SCALES
     width: int = 640
@@ -111,6 +114,10 @@ class FrameRecord:
     """IoU of the detection matched to the ground truth (None: no match at the IoU threshold)."""
     matched_box: tuple[float, float, float, float] | None = None
     false_positives: int = 0
+    """Detections not matched to the target (all of them on a frame without the target)."""
+    unmatched_on_target: int = 0
+    """Of those, the ones overlapping the target's box: a fragment, a duplicate or a loose box, not a wrong
+    object."""
     detector_depth_m: float | None = None
     true_depth_m: float | None = None
     detector_features: tuple[float, float, float, float] | None = None
@@ -121,6 +128,9 @@ class FrameRecord:
     """The emulated box mapped from the training depth camera's pixels into the RGB image's."""
     emulated_depth_m: float | None = None
     emulated_true_depth_m: float | None = None
+    emulated_clean_depth_m: float | None = None
+    """The emulation's depth read on the unjittered projected box: its error is the systematic part."""
+    emulated_clean_true_depth_m: float | None = None
     emulated_features: tuple[float, float, float, float] | None = None
 
     @property
@@ -287,7 +297,10 @@ def map_box_between_cameras(
 
 
 @dataclass(frozen=True)
-class _Pose:
+class CameraPose:
+    """Where the camera is asked to be: optical centre on the floor plane, heading, and the target's distance
+    and bearing (positive: target to the left) from it."""
+
     camera_xy: np.ndarray
     yaw: float
     distance_m: float
@@ -297,12 +310,19 @@ class _Pose:
 class FrameSource:
     """Places the robot of one scenario's episode so the camera sees the target as asked, and renders."""
 
-    def __init__(self, env: CrowdNavEnv, rgb_camera: D435Config, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        env: CrowdNavEnv,
+        rgb_camera: D435Config,
+        rng: np.random.Generator,
+        max_bearing_fraction: float = 0.85,
+    ) -> None:
         self.env = env
         self.world = env.world
         self.rgb_camera = rgb_camera
         self.rng = rng
         self.half_fov = math.radians(rgb_camera.hfov_deg) / 2.0
+        self.max_bearing = max_bearing_fraction * self.half_fov
 
     # -- placement --------------------------------------------------------------------------------------
     def _base_is_free(self, base_xy: np.ndarray) -> bool:
@@ -337,7 +357,7 @@ class FrameSource:
                 return False
         return True
 
-    def _pose_looking_at_target(self, distance: float, bearing: float, clear: bool) -> _Pose | None:
+    def _pose_looking_at_target(self, distance: float, bearing: float, clear: bool) -> CameraPose | None:
         target = self.world.target_xy
         for _ in range(200):
             phi = self.rng.uniform(-math.pi, math.pi)
@@ -349,27 +369,27 @@ class FrameSource:
                 continue
             if clear and not self._line_is_clear(cam, target):
                 continue
-            return _Pose(cam, yaw, distance, bearing)
+            return CameraPose(cam, yaw, distance, bearing)
         return None
 
-    def place(self, pose: _Pose) -> None:
+    def place(self, pose: CameraPose) -> None:
         base = pose.camera_xy - CAMERA_FORWARD_M * np.array([math.cos(pose.yaw), math.sin(pose.yaw)])
         w = self.world
         w.data.qpos[w.qpos_adr] = [base[0], base[1], pose.yaw]
         mujoco.mj_forward(w.model, w.data)
 
-    def _move_obstacle(self, index: int, xy: np.ndarray) -> None:
+    def move_obstacle(self, index: int, xy: np.ndarray) -> None:
         w = self.world
         w.obstacle_xy[index] = xy
         w.data.mocap_pos[w.obstacle_mocap[index], :2] = xy
         mujoco.mj_forward(w.model, w.data)
 
     # -- frames -------------------------------------------------------------------------------------------
-    def clear_pose(self, distance: float) -> _Pose | None:
-        bearing = self.rng.uniform(-1.0, 1.0) * self._max_bearing
+    def clear_pose(self, distance: float) -> CameraPose | None:
+        bearing = self.rng.uniform(-1.0, 1.0) * self.max_bearing
         return self._pose_looking_at_target(distance, bearing, clear=True)
 
-    def occluded_pose(self, distance: float) -> tuple[_Pose, int, np.ndarray] | None:
+    def occluded_pose(self, distance: float) -> tuple[CameraPose, int, np.ndarray] | None:
         """A pose looking at the target and the obstacle to move onto its line of sight (index, where)."""
         w = self.world
         if not w.active_obstacles:
@@ -377,7 +397,7 @@ class FrameSource:
         radius = w.obstacle_radius
         if distance < radius * 2 + 0.45:
             return None
-        bearing = self.rng.uniform(-1.0, 1.0) * self._max_bearing
+        bearing = self.rng.uniform(-1.0, 1.0) * self.max_bearing
         pose = self._pose_looking_at_target(distance, bearing, clear=False)
         if pose is None:
             return None
@@ -394,7 +414,7 @@ class FrameSource:
         index = int(self.rng.integers(w.active_obstacles))
         return pose, index, pose.camera_xy + along * axis + lateral * normal
 
-    def empty_pose(self) -> _Pose | None:
+    def empty_pose(self) -> CameraPose | None:
         """A pose with the target well outside the FOV, facing an obstacle when there is one (half the time)."""
         w = self.world
         for _ in range(200):
@@ -410,14 +430,8 @@ class FrameSource:
             base = cam - CAMERA_FORWARD_M * _unit(yaw)
             if self._base_is_free(base):
                 distance = float(np.hypot(*(w.target_xy - cam)))
-                return _Pose(cam, yaw, distance, _wrap(to_target - yaw))
+                return CameraPose(cam, yaw, distance, _wrap(to_target - yaw))
         return None
-
-    @property
-    def _max_bearing(self) -> float:
-        return self._bearing_fraction * self.half_fov
-
-    _bearing_fraction = 0.85
 
 
 def _unit(angle: float) -> np.ndarray:
@@ -435,10 +449,11 @@ def measure_frame(
     source: FrameSource,
     detector: Detector,
     kind: str,
-    pose: _Pose,
+    pose: CameraPose,
     light_scale: float,
     iou_threshold: float,
     rng: np.random.Generator,
+    seed: int = -1,
 ) -> FrameRecord:
     """Render the placed frame, run the detector and the training emulation on it, and compare with truth."""
     env, world, rgb_cam = source.env, source.world, source.rgb_camera
@@ -448,7 +463,7 @@ def measure_frame(
     gt_box, visible = ground_truth(world, rgb_cam)
     record = FrameRecord(
         scenario=world.scenario.name,
-        seed=-1,
+        seed=seed,
         kind=kind,
         distance_m=pose.distance_m,
         bearing_deg=math.degrees(pose.bearing_rad),
@@ -464,7 +479,10 @@ def measure_frame(
         best_iou, best = max(((box_iou(gt_box, d.box_xyxy), d) for d in dets), key=lambda t: t[0])
         if best_iou >= iou_threshold:
             matched, record.matched_iou, record.matched_box = best, best_iou, best.box_xyxy
-    record.false_positives = len(dets) - (1 if matched is not None else 0)
+    unmatched = [d for d in dets if d is not matched]
+    record.false_positives = len(unmatched)
+    if gt_box is not None:
+        record.unmatched_on_target = sum(box_iou(gt_box, d.box_xyxy) > 0.0 for d in unmatched)
     if matched is not None:
         record.detector_features = (matched.u, matched.v, matched.w, matched.h)
         record.detector_depth_m = detector_depth(world, rgb_cam, matched.box_xyxy, rng)
@@ -493,6 +511,12 @@ def _emulate(record: FrameRecord, env: CrowdNavEnv, rgb_cam: D435Config, rng: np
         record.emulated_depth_m = emulated.depth_m
         record.emulated_true_depth_m = true_cone_depth(world, rgb_cam, box_rgb)
         record.emulated_features = (emulated.u, emulated.v, emulated.width_fraction, emulated.height_fraction)
+    clean_box = project_target_box(world.target_xy, cam_xyz, cam_yaw, camera)
+    if clean_box is not None and record.gt_box is not None:
+        record.emulated_clean_depth_m = read_depth(clean_box)
+        record.emulated_clean_true_depth_m = true_cone_depth(
+            world, rgb_cam, map_box_between_cameras(clean_box, camera, rgb_cam)
+        )
 
 
 # -- the frame set ------------------------------------------------------------------------------------------
@@ -518,8 +542,7 @@ def generate_records(
             for seed in config.seeds:
                 env.reset(seed=seed)
                 rng = np.random.default_rng([config.rng_seed, s_index, seed])
-                source = FrameSource(env, rgb_cam, rng)
-                source._bearing_fraction = config.max_bearing_fraction
+                source = FrameSource(env, rgb_cam, rng, config.max_bearing_fraction)
                 plan = _frame_plan(config, source, rng)
                 for frame_index, (kind, make_pose) in enumerate(plan):
                     # Sensor noise and the emulation's draws get their own stream, so the frame set does not
@@ -534,17 +557,18 @@ def generate_records(
                     if kind == "occluded":
                         pose, index, where = made
                         before = env.world.obstacle_xy[index].copy()
-                        source._move_obstacle(index, where)
+                        source.move_obstacle(index, where)
                         try:
                             record = measure_frame(
-                                source, detector, kind, pose, light, config.iou_threshold, noise
+                                source, detector, kind, pose, light, config.iou_threshold, noise, seed
                             )
                         finally:
-                            source._move_obstacle(index, before)
+                            source.move_obstacle(index, before)
                         record.occluder = (index, float(where[0]), float(where[1]))
                     else:
-                        record = measure_frame(source, detector, kind, made, light, config.iou_threshold, noise)
-                    record.seed = seed
+                        record = measure_frame(
+                            source, detector, kind, made, light, config.iou_threshold, noise, seed
+                        )
                     records.append(record)
                     if progress is not None:
                         progress(done, total)
@@ -571,7 +595,7 @@ def _frame_plan(config: SimEvalConfig, source: FrameSource, rng: np.random.Gener
 # -- summary ------------------------------------------------------------------------------------------------
 
 
-def _mean(values: Sequence[float]) -> float:
+def _mean(values: Sequence[float] | np.ndarray) -> float:
     return float(np.mean(values)) if len(values) else float("nan")
 
 
@@ -579,104 +603,127 @@ def _ratio(num: int, den: int) -> float:
     return num / den if den else float("nan")
 
 
-def _group_stats(records: Sequence[FrameRecord]) -> dict[str, float]:
-    """Detector and emulation numbers over a group of frames that all have the target in view."""
-    with_gt = [r for r in records if r.gt_box is not None]
-    hits = [r for r in with_gt if r.detected]
-    depth_err = [
-        r.detector_depth_m - r.true_depth_m
-        for r in hits
-        if r.detector_depth_m is not None and r.true_depth_m is not None
-    ]
-    emu = [r for r in with_gt if r.emulated_detected]
-    emu_depth_err = [
-        r.emulated_depth_m - r.emulated_true_depth_m
-        for r in emu
-        if r.emulated_depth_m is not None and r.emulated_true_depth_m is not None
-    ]
-    both = [r for r in hits if r.emulated_detected and r.emulated_box_rgb is not None]
-    centre_diff = [_centre_distance(r.matched_box, r.emulated_box_rgb) for r in both]  # type: ignore[arg-type]
-    depth_diff = [
-        r.emulated_depth_m - r.detector_depth_m
-        for r in both
-        if r.emulated_depth_m is not None and r.detector_depth_m is not None
-    ]
-    return {
-        "frames": float(len(with_gt)),
-        "recall": _ratio(len(hits), len(with_gt)),
-        "mean_iou": _mean([r.matched_iou for r in hits]),  # type: ignore[misc]
-        "depth_valid": _ratio(len(depth_err), len(hits)),
-        "depth_mae_m": _mean(np.abs(depth_err)),
-        "depth_bias_m": _mean(depth_err),
-        "emulated_rate": _ratio(len(emu), len(with_gt)),
-        "emulated_depth_mae_m": _mean(np.abs(emu_depth_err)),
-        "centre_diff_px": _mean(centre_diff),
-        "depth_diff_m": _mean(np.abs(depth_diff)),
-    }
+def _centre(box: Sequence[float]) -> tuple[float, float]:
+    return 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
 
 
 def _centre_distance(a: Sequence[float], b: Sequence[float]) -> float:
-    return float(math.hypot(0.5 * (a[0] + a[2] - b[0] - b[2]), 0.5 * (a[1] + a[3] - b[1] - b[3])))
+    (ax, ay), (bx, by) = _centre(a), _centre(b)
+    return float(math.hypot(ax - bx, ay - by))
+
+
+def _errors(pairs: Sequence[tuple[float | None, float | None]]) -> np.ndarray:
+    """measured - true over the pairs where both exist."""
+    return np.array([m - t for m, t in pairs if m is not None and t is not None], dtype=float)
+
+
+def _group_stats(records: Sequence[FrameRecord]) -> dict[str, float]:
+    """Detector and emulation numbers over a group of frames with the target in view."""
+    with_gt = [r for r in records if r.gt_box is not None]
+    hits = [r for r in with_gt if r.detected]
+    emu = [r for r in with_gt if r.emulated_detected]
+    both = [r for r in hits if r.emulated_detected]
+    depth_err = _errors([(r.detector_depth_m, r.true_depth_m) for r in hits])
+    emu_err = _errors([(r.emulated_depth_m, r.emulated_true_depth_m) for r in emu])
+    clean_err = _errors([(r.emulated_clean_depth_m, r.emulated_clean_true_depth_m) for r in with_gt])
+    emu_vs_det = _errors([(r.emulated_depth_m, r.detector_depth_m) for r in both])
+    return {
+        "frames": float(len(with_gt)),
+        "recall": _ratio(len(hits), len(with_gt)),
+        "mean_iou": _mean([r.matched_iou for r in hits if r.matched_iou is not None]),
+        "depth_valid": _ratio(len(depth_err), len(hits)),
+        "depth_mae_m": _mean(np.abs(depth_err)),
+        "depth_bias_m": _mean(depth_err),
+        "detector_centre_error_px": _mean([_centre_distance(r.matched_box, r.gt_box) for r in hits]),  # type: ignore[arg-type]
+        "emulated_rate": _ratio(len(emu), len(with_gt)),
+        "emulated_centre_error_px": _mean([_centre_distance(r.emulated_box_rgb, r.gt_box) for r in emu]),  # type: ignore[arg-type]
+        "centre_diff_px": _mean([_centre_distance(r.matched_box, r.emulated_box_rgb) for r in both]),  # type: ignore[arg-type]
+        "emulated_depth_valid": _ratio(len(emu_err), len(emu)),
+        "emulated_depth_mae_m": _mean(np.abs(emu_err)),
+        "emulated_depth_bias_m": _mean(emu_err),
+        "emulated_clean_depth_mae_m": _mean(np.abs(clean_err)),
+        "depth_diff_m": _mean(np.abs(emu_vs_det)),
+        "emulated_visible_fraction_diff": _mean(
+            [abs(r.emulated_visible_fraction - r.visible_fraction) for r in with_gt]
+        ),
+    }
 
 
 def summarise(records: Sequence[FrameRecord], config: SimEvalConfig, skipped: int = 0) -> dict:
-    """Precision, recall, IoU and depth error overall and by bin, and the detector-vs-emulation comparison."""
+    """Precision, recall, IoU and depth error overall and by bin, and the detector-vs-emulation comparison.
+
+    Precision follows the usual benchmark rule for barely visible objects (KITTI's "don't care"): a target
+    less than `IGNORE_BELOW_VISIBLE` visible (the emulation's own cut-off, below which training never sees a
+    detection) neither earns a true positive nor makes the detections on it false; `precision_strict` counts
+    every detection that is not matched at the IoU threshold as false.
+    """
     with_gt = [r for r in records if r.gt_box is not None]
     tp = sum(r.detected for r in records)
-    fp = sum(r.false_positives for r in records)
+    fp_all = sum(r.false_positives for r in records)
+    hard = [r for r in with_gt if r.visible_fraction < IGNORE_BELOW_VISIBLE]
+    ignored = sum(len(r.detections) for r in hard)
+    tp_counted = tp - sum(r.detected for r in hard)
+    fp_background = sum(r.false_positives - r.unmatched_on_target for r in records)
+    fp_on_target = sum(r.unmatched_on_target for r in records if r.visible_fraction >= IGNORE_BELOW_VISIBLE)
     target_set = [r for r in with_gt if r.distance_m <= NEAR_RANGE_M and r.visible_fraction > MOSTLY_VISIBLE]
-    target_hits = sum(r.detected for r in target_set)
-    overall = {
+    overall: dict = {
         "frames": len(records),
         "frames_with_target": len(with_gt),
         "frames_without_target": len(records) - len(with_gt),
         "skipped_poses": skipped,
         "true_positives": tp,
-        "false_positives": fp,
         "false_negatives": len(with_gt) - tp,
-        "precision": _ratio(tp, tp + fp),
+        "false_positives": fp_all,
+        "false_positives_background": fp_background,
+        "false_positives_on_target": fp_on_target,
+        "ignored_detections": ignored,
+        "precision": _ratio(tp_counted, tp_counted + fp_background + fp_on_target),
+        "precision_strict": _ratio(tp, tp + fp_all),
         "recall": _ratio(tp, len(with_gt)),
-        "recall_near_mostly_visible": _ratio(target_hits, len(target_set)),
+        "recall_near_mostly_visible": _ratio(sum(r.detected for r in target_set), len(target_set)),
         "near_mostly_visible_frames": len(target_set),
-        "mean_iou": _mean([r.matched_iou for r in records if r.detected]),  # type: ignore[misc]
-        "false_positives_on_empty_frames": sum(r.false_positives for r in records if r.gt_box is None),
         "emulated_false_positives": 0,
     }
-    overall.update({k: v for k, v in _group_stats(records).items() if k.startswith(("depth", "emulated", "centre"))})
+    overall.update({k: v for k, v in _group_stats(records).items() if k not in ("frames", "recall")})
     overall["meets_recall_target"] = bool(overall["recall_near_mostly_visible"] >= RECALL_TARGET)
     overall["meets_precision_target"] = bool(overall["precision"] >= PRECISION_TARGET)
 
     def grouped(key: Callable[[FrameRecord], str | None], order: Sequence[str]) -> dict[str, dict[str, float]]:
-        out: dict[str, list[FrameRecord]] = {name: [] for name in order}
-        for r in with_gt:
+        members: dict[str, list[FrameRecord]] = {name: [] for name in order}
+        for r in records:
             name = key(r)
             if name is not None:
-                out.setdefault(name, []).append(r)
-        return {name: _group_stats(rs) for name, rs in out.items() if rs}
+                members.setdefault(name, []).append(r)
+        out = {}
+        for name, rs in members.items():
+            if not rs:
+                continue
+            out[name] = _group_stats(rs)
+            out[name]["all_frames"] = float(len(rs))
+            out[name]["false_positives_background"] = float(
+                sum(r.false_positives - r.unmatched_on_target for r in rs)
+            )
+        return out
 
     dist_edges = config.distance_edges_m
     dist_names = [f"{lo:g}-{hi:g} m" for lo, hi in zip(dist_edges[:-1], dist_edges[1:], strict=True)]
     vis_names = [
         f"{lo:.2f}-{min(hi, 1.0):.2f}" for lo, hi in zip(VISIBILITY_EDGES[:-1], VISIBILITY_EDGES[1:], strict=True)
     ]
-    by_distance = grouped(lambda r: _named_bin(dist_edges, r.distance_m, dist_names), dist_names)
-    by_visibility = grouped(lambda r: _named_bin(VISIBILITY_EDGES, r.visible_fraction, vis_names), vis_names)
-    by_scenario = grouped(lambda r: r.scenario, list(config.scenarios))
     light_names = [f"x{s:g}" for s in config.light_scales]
-    by_light = grouped(lambda r: f"x{r.light_scale:g}", light_names)
-    by_kind = grouped(lambda r: r.kind, ["clear", "occluded"])
-    for name, rows in (("by_scenario", by_scenario), ("by_light", by_light)):
-        for group_name in list(rows):
-            members = [r for r in records if (r.scenario if name == "by_scenario" else f"x{r.light_scale:g}") == group_name]
-            rows[group_name]["false_positives"] = float(sum(r.false_positives for r in members))
-            rows[group_name]["all_frames"] = float(len(members))
+    in_view = {id(r) for r in with_gt}
     return {
         "overall": overall,
-        "by_distance": by_distance,
-        "by_visibility": by_visibility,
-        "by_scenario": by_scenario,
-        "by_light": by_light,
-        "by_kind": by_kind,
+        "by_distance": grouped(
+            lambda r: _named_bin(dist_edges, r.distance_m, dist_names) if id(r) in in_view else None, dist_names
+        ),
+        "by_visibility": grouped(
+            lambda r: _named_bin(VISIBILITY_EDGES, r.visible_fraction, vis_names) if id(r) in in_view else None,
+            vis_names,
+        ),
+        "by_kind": grouped(lambda r: r.kind, ["clear", "occluded", "empty"]),
+        "by_scenario": grouped(lambda r: r.scenario, list(config.scenarios)),
+        "by_light": grouped(lambda r: f"x{r.light_scale:g}", light_names),
         "emulation_features": _feature_differences(with_gt),
         "targets": {"recall_near_mostly_visible": RECALL_TARGET, "precision": PRECISION_TARGET},
         "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()},
@@ -702,64 +749,109 @@ def _feature_differences(with_gt: Sequence[FrameRecord]) -> dict[str, float]:
     out: dict[str, float] = {"frames": float(len(pairs))}
     if not pairs:
         return out
-    diff = np.stack([e - d for e, d in pairs])
+    emulated = np.stack([e for e, _ in pairs])
+    robot = np.stack([d for _, d in pairs])
+    diff = emulated - robot
     for i, name in enumerate(("u", "v", "w", "h")):
         out[f"{name}_bias"] = float(diff[:, i].mean())
         out[f"{name}_mae"] = float(np.abs(diff[:, i]).mean())
+    # Least-squares slope through the origin: how much larger training's h is than the robot's.
+    out["h_ratio"] = float((emulated[:, 3] @ robot[:, 3]) / max(float(robot[:, 3] @ robot[:, 3]), 1e-12))
     return out
 
 
 # -- table --------------------------------------------------------------------------------------------------
 
 
-def _fmt(value: float, digits: int = 2) -> str:
+def _fmt(value: float | None, digits: int = 2) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "-"
     return f"{value:.{digits}f}"
+
+
+_DETECTOR_COLUMNS = (
+    ("n", "frames", 0, 5),
+    ("recall", "recall", 2, 6),
+    ("IoU", "mean_iou", 2, 5),
+    ("ctr px", "detector_centre_error_px", 1, 6),
+    ("z MAE m", "depth_mae_m", 3, 7),
+    ("z bias m", "depth_bias_m", 3, 8),
+    ("z valid", "depth_valid", 2, 7),
+)
+_EMULATION_COLUMNS = (
+    ("n", "frames", 0, 5),
+    ("det rate", "recall", 2, 8),
+    ("emu rate", "emulated_rate", 2, 8),
+    ("det ctr px", "detector_centre_error_px", 1, 10),
+    ("emu ctr px", "emulated_centre_error_px", 1, 10),
+    ("emu-det px", "centre_diff_px", 1, 10),
+    ("det z MAE", "depth_mae_m", 3, 9),
+    ("emu z MAE", "emulated_depth_mae_m", 3, 9),
+    ("emu0 z MAE", "emulated_clean_depth_mae_m", 3, 10),
+    ("|emu-det| z", "depth_diff_m", 3, 11),
+    ("|dvis|", "emulated_visible_fraction_diff", 2, 6),
+)
+
+
+def _table(title: str, rows: dict[str, dict[str, float]], columns: Sequence[tuple], fp: bool) -> list[str]:
+    head = f"{title:<14}" + "".join(f" {name:>{width}}" for name, _, _, width in columns)
+    if fp:
+        head += "  FP bg/frames"
+    lines = [head]
+    for name, stats in rows.items():
+        if not fp and not stats["frames"]:
+            continue
+        line = f"{name:<14}" + "".join(
+            f" {_fmt(stats[key], digits) if key != 'frames' else int(stats[key]):>{width}}"
+            for _, key, digits, width in columns
+        )
+        if fp:
+            line += f"  {int(stats['false_positives_background'])}/{int(stats['all_frames'])}"
+        lines.append(line)
+    return lines
 
 
 def format_table(summary: dict) -> list[str]:
     """Plain text lines: the headline numbers against the targets, then one table per grouping."""
     o = summary["overall"]
     lines = [
-        f"Cone detector on MuJoCo frames: {o['frames']} frames ({o['frames_with_target']} with the target, "
-        f"{o['frames_without_target']} without; {o['skipped_poses']} poses not placeable)",
-        f"  precision {_fmt(o['precision'], 3)} (target >= {PRECISION_TARGET})  "
-        f"TP {o['true_positives']}  FP {o['false_positives']} ({o['false_positives_on_empty_frames']} on empty "
-        f"frames)  FN {o['false_negatives']}",
-        f"  recall {_fmt(o['recall'], 3)}; within {NEAR_RANGE_M:g} m and > {MOSTLY_VISIBLE:g} visible: "
-        f"{_fmt(o['recall_near_mostly_visible'], 3)} of {o['near_mostly_visible_frames']} (target >= {RECALL_TARGET})",
-        f"  mean IoU {_fmt(o['mean_iou'], 3)}  depth MAE {_fmt(o['depth_mae_m'], 3)} m (bias "
-        f"{_fmt(o['depth_bias_m'], 3)} m, valid {_fmt(o['depth_valid'], 2)})",
+        f"Cone detector on MuJoCo frames: {o['frames']} frames ({o['frames_with_target']} with the target in view, "
+        f"{o['frames_without_target']} without; {o['skipped_poses']} asked-for poses not placeable)",
+        f"  precision {_fmt(o['precision'], 3)} (target >= {PRECISION_TARGET}; strict {_fmt(o['precision_strict'], 3)})"
+        f"  TP {o['true_positives']}  FP background {o['false_positives_background']}  FP on target "
+        f"{o['false_positives_on_target']}  ignored (target < {IGNORE_BELOW_VISIBLE:g} visible) "
+        f"{o['ignored_detections']}  FN {o['false_negatives']}",
+        f"  recall within {NEAR_RANGE_M:g} m and > {MOSTLY_VISIBLE:g} visible {_fmt(o['recall_near_mostly_visible'], 3)}"
+        f" of {o['near_mostly_visible_frames']} (target >= {RECALL_TARGET}); all in view {_fmt(o['recall'], 3)}",
+        f"  mean IoU {_fmt(o['mean_iou'], 3)}  centre error {_fmt(o['detector_centre_error_px'], 1)} px  "
+        f"depth MAE {_fmt(o['depth_mae_m'], 3)} m (bias {_fmt(o['depth_bias_m'], 3)} m, valid "
+        f"{_fmt(o['depth_valid'], 2)})",
         f"  targets met: recall {'yes' if o['meets_recall_target'] else 'NO'}, "
         f"precision {'yes' if o['meets_precision_target'] else 'NO'}",
+        "",
+        "Detector (robot path: RGB 640x480 -> ConeDetector -> target_depth_from_box on colour-aligned D435 depth)",
     ]
-    header = (
-        f"{'':>14} {'n':>4} {'recall':>6} {'IoU':>5} {'dMAE m':>7} {'dBias m':>7} {'dValid':>6} | "
-        f"{'emuRate':>7} {'emu dMAE':>8} {'ctrDiff px':>10} {'|dz| emu-det':>12}"
-    )
     for title, key in (
-        ("By distance", "by_distance"),
-        ("By visible fraction", "by_visibility"),
-        ("By frame kind", "by_kind"),
-        ("By scenario", "by_scenario"),
-        ("By lighting", "by_light"),
+        ("distance", "by_distance"),
+        ("visible", "by_visibility"),
+        ("frame kind", "by_kind"),
+        ("scenario", "by_scenario"),
+        ("lighting", "by_light"),
     ):
-        lines += ["", title, header]
-        for name, s in summary[key].items():
-            extra = f"  FP {int(s['false_positives'])}/{int(s['all_frames'])} frames" if "false_positives" in s else ""
-            lines.append(
-                f"{name:>14} {int(s['frames']):>4} {_fmt(s['recall']):>6} {_fmt(s['mean_iou']):>5} "
-                f"{_fmt(s['depth_mae_m'], 3):>7} {_fmt(s['depth_bias_m'], 3):>7} {_fmt(s['depth_valid']):>6} | "
-                f"{_fmt(s['emulated_rate']):>7} {_fmt(s['emulated_depth_mae_m'], 3):>8} "
-                f"{_fmt(s['centre_diff_px'], 1):>10} {_fmt(s['depth_diff_m'], 3):>12}{extra}"
-            )
+        lines += _table(title, summary[key], _DETECTOR_COLUMNS, fp=key in ("by_kind", "by_scenario", "by_light"))
+    lines += [
+        "",
+        "Emulation (training path: emulate_detection on the 80x48 camera) vs detector, same frames; boxes in RGB px,",
+        "emu0 = the emulation's depth read on its unjittered box, |dvis| = 80x48 vs full-res visible fraction",
+    ]
+    for title, key in (("distance", "by_distance"), ("visible", "by_visibility"), ("frame kind", "by_kind")):
+        lines += _table(title, summary[key], _EMULATION_COLUMNS, fp=False)
     f = summary["emulation_features"]
     if f.get("frames"):
         lines += [
-            "",
-            f"Policy target features, emulated (training) - detector (robot), over {int(f['frames'])} frames:",
-            "  " + "  ".join(f"{n}: bias {_fmt(f[n + '_bias'], 3)} MAE {_fmt(f[n + '_mae'], 3)}" for n in "uvwh"),
+            f"Policy target features, emulated (training) - detector (robot), {int(f['frames'])} frames: "
+            + "  ".join(f"{n} bias {_fmt(f[n + '_bias'], 3)} MAE {_fmt(f[n + '_mae'], 3)}" for n in "uvwh")
+            + f"  (training h = {_fmt(f['h_ratio'], 2)} x robot h)",
         ]
     return lines
 

@@ -1,0 +1,104 @@
+"""A privileged teacher: a dynamic-window planner that sees the true state (a training aid, never deployed).
+
+It knows every obstacle's position and velocity, the walls and the target, and picks the (v, w) whose
+short constant-command rollout makes the most progress while keeping clear of everything, assuming the
+obstacles keep their current velocity. The depth student learns from it (behaviour cloning with DAgger, then
+TD3 fine-tuning), which cuts training wall-clock by orders of magnitude; see `policy/distill.py`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot.platform import FOOTPRINT_RADIUS_M, V_MAX_MPS, W_MAX_RADPS
+from sim.layout import TARGET_BASE_RADIUS_M
+
+
+@dataclass(frozen=True)
+class TeacherConfig:
+    """Planner constants (ours)."""
+
+    horizon_s: float = 1.6
+    dt_s: float = 0.1
+    v_samples: int = 6
+    w_samples: int = 13
+    safety_gap_m: float = 0.12
+    """Rollouts that come nearer than this to anything are rejected (the episode's stop gap is 0.06 m)."""
+    clearance_weight: float = 0.6
+    clearance_cap_m: float = 0.6
+    heading_weight: float = 0.3
+    uncertainty_mps: float = 0.15
+    """Growth of the berth given to moving obstacles per second of look-ahead."""
+
+
+class PrivilegedTeacher:
+    """Dynamic-window planner over ground truth; `act(state)` -> (v, w)."""
+
+    name = "teacher"
+
+    def __init__(self, obstacle_radius_m: float, walls: np.ndarray, config: TeacherConfig | None = None) -> None:
+        self.config = config or TeacherConfig()
+        self.obstacle_radius = obstacle_radius_m
+        self.walls = np.asarray(walls, dtype=float)
+        cfg = self.config
+        v = np.linspace(0.0, V_MAX_MPS, cfg.v_samples)
+        w = np.linspace(-W_MAX_RADPS, W_MAX_RADPS, cfg.w_samples)
+        self.candidates = np.stack(np.meshgrid(v, w, indexing="ij"), -1).reshape(-1, 2)
+        self.times = np.arange(1, round(cfg.horizon_s / cfg.dt_s) + 1) * cfg.dt_s
+
+    def reset(self) -> None:
+        """Stateless."""
+
+    def _rollout(self, pose: np.ndarray) -> np.ndarray:
+        """(K, T, 2) robot positions for every candidate under constant (v, w) (exact unicycle arcs)."""
+        x, y, yaw = pose
+        v = self.candidates[:, 0:1]
+        w = self.candidates[:, 1:2]
+        t = self.times[None, :]
+        straight = np.abs(w) < 1e-6
+        w_safe = np.where(straight, 1.0, w)
+        heading = yaw + w * t
+        dx = np.where(straight, v * t * np.cos(yaw), v / w_safe * (np.sin(heading) - np.sin(yaw)))
+        dy = np.where(straight, v * t * np.sin(yaw), -v / w_safe * (np.cos(heading) - np.cos(yaw)))
+        return np.stack([x + dx, y + dy], -1)
+
+    def act(self, state: dict[str, np.ndarray]) -> np.ndarray:
+        cfg = self.config
+        pose = state["robot_pose"]
+        target = state["target_xy"]
+        path = self._rollout(pose)  # (K, T, 2)
+        gap = np.full(path.shape[:2], np.inf)
+        if len(state["obstacle_xy"]):
+            future = state["obstacle_xy"][None, :, :] + self.times[:, None, None] * state["obstacle_vel"][None, :, :]
+            d = np.linalg.norm(path[:, :, None, :] - future[None], axis=-1)  # (K, T, N)
+            # Their velocities wander (Brownian): the further ahead, the wider the berth.
+            gap = d.min(axis=2) - self.obstacle_radius - FOOTPRINT_RADIUS_M - cfg.uncertainty_mps * self.times[None, :]
+        w = self.walls
+        px, py = path[..., 0:1], path[..., 1:2]
+        dx = np.maximum(np.maximum(w[:, 0] - px, px - w[:, 2]), 0.0)
+        dy = np.maximum(np.maximum(w[:, 1] - py, py - w[:, 3]), 0.0)
+        wall_gap = np.hypot(dx, dy).min(axis=-1) - FOOTPRINT_RADIUS_M
+        gap = np.minimum(gap, wall_gap)
+        min_gap = gap.min(axis=1)
+        final = path[:, -1, :]
+        start_dist = np.linalg.norm(target - pose[:2]) - TARGET_BASE_RADIUS_M - FOOTPRINT_RADIUS_M
+        dist_to_target = np.linalg.norm(final - target, axis=1) - TARGET_BASE_RADIUS_M - FOOTPRINT_RADIUS_M
+        # A rollout that reaches the target first is judged only up to that point.
+        reach = np.linalg.norm(path - target, axis=-1) - TARGET_BASE_RADIUS_M - FOOTPRINT_RADIUS_M <= 0.12
+        reached = reach.any(axis=1)
+        first = np.where(reached, reach.argmax(axis=1), len(self.times) - 1)
+        until_reached = np.arange(len(self.times))[None, :] <= first[:, None]
+        min_gap = np.where(until_reached, gap, np.inf).min(axis=1)
+        progress = start_dist - np.where(reached, 0.0, dist_to_target)
+        final_heading = pose[2] + self.candidates[:, 1] * self.times[-1]
+        bearing = np.arctan2(target[1] - final[:, 1], target[0] - final[:, 0])
+        heading_error = np.abs(np.angle(np.exp(1j * (bearing - final_heading))))
+        score = (
+            progress
+            + cfg.clearance_weight * np.minimum(min_gap, cfg.clearance_cap_m)
+            - cfg.heading_weight * heading_error / np.pi
+        )
+        score = np.where(min_gap < cfg.safety_gap_m, -1e6 + min_gap, score)
+        return self.candidates[int(np.argmax(score))].astype(np.float32)
