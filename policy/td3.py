@@ -31,8 +31,10 @@ import torch
 import torch.nn.functional as F
 
 from policy.networks import ActionScaler, Actor, Encoder, NetworkConfig, TwinCritic, obs_to_tensors
+from policy.replay_buffer import ReplayBuffer
 from policy.san import attention_to_history
 from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
+from sim.observation import ObservationSpec
 
 ACTION_LOW = np.array([V_MIN_MPS, -W_MAX_RADPS], np.float32)
 ACTION_HIGH = np.array([V_MAX_MPS, W_MAX_RADPS], np.float32)
@@ -231,11 +233,8 @@ class TD3Agent:
 # -------------------------------------------------------------------- benchmarks
 
 
-def synthetic_buffer(steps: int = 2000, seed: int = 0, network: NetworkConfig | None = None):
+def synthetic_buffer(steps: int = 2000, seed: int = 0, network: NetworkConfig | None = None) -> ReplayBuffer:
     """A replay buffer filled with random observations (episodes of 100 steps), for benchmarks and tests."""
-    from policy.replay_buffer import ReplayBuffer
-    from sim.observation import ObservationSpec
-
     network = network or NetworkConfig()
     spec = ObservationSpec(
         depth_height=network.depth_hw[0],
@@ -249,9 +248,7 @@ def synthetic_buffer(steps: int = 2000, seed: int = 0, network: NetworkConfig | 
 
     def observation(step: int) -> dict[str, np.ndarray]:
         mask = np.zeros(length, np.float32)
-        mask[length - min(step, length) :] = 1.0
-        if step == 0:
-            mask[-1] = 1.0
+        mask[length - min(step + 1, length) :] = 1.0  # step t of an episode has t + 1 rows
         return {
             "depth": rng.uniform(0.0, spec.depth_max_m, (spec.depth_height, spec.depth_width)).astype(
                 np.float32
@@ -264,7 +261,7 @@ def synthetic_buffer(steps: int = 2000, seed: int = 0, network: NetworkConfig | 
 
     obs = observation(0)
     step = 0
-    for i in range(steps):
+    for _ in range(steps):
         step += 1
         next_obs = observation(step)
         truncated = step == 100
@@ -276,7 +273,7 @@ def synthetic_buffer(steps: int = 2000, seed: int = 0, network: NetworkConfig | 
             truncated,
             next_obs,
         )
-        if not buffer.open_episode[0] or i == steps - 1:
+        if not buffer.open_episode[0]:
             step = 0
             next_obs = observation(0)
         obs = next_obs

@@ -177,6 +177,24 @@ def train(
     console.print(f"policy: {run_dir / 'policy.pt'}; learning curve: {run_dir / 'learning_curve.png'}")
 
 
+@app.command()
+def distill(
+    run_dir: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/distill"),
+    rounds: Annotated[int, typer.Option(help="DAgger rounds.")] = 12,
+    steps_per_round: Annotated[int, typer.Option(help="Environment steps collected per round.")] = 12_000,
+    updates_per_round: Annotated[int, typer.Option(help="Behaviour-cloning updates per round.")] = 1500,
+    hours: Annotated[float | None, typer.Option(help="Stop after this wall-clock budget.")] = None,
+    seed: Annotated[int, typer.Option()] = 0,
+    num_threads: Annotated[int, typer.Option(help="torch threads (1 on a busy machine).")] = 1,
+) -> None:
+    """Distil the privileged teacher into the depth student (DAgger): the fast variant of the shipped policy."""
+    from policy.distill import DistillConfig, Distiller
+
+    cfg = DistillConfig(rounds=rounds, steps_per_round=steps_per_round, updates_per_round=updates_per_round,
+                        hours=hours, seed=seed, num_threads=num_threads)
+    console.print(Distiller(cfg, run_dir).run())
+
+
 @bench_app.command("sim")
 def bench_sim(
     scenario: Annotated[str, typer.Option()] = "dynamic12",

@@ -30,11 +30,12 @@ class DetectionEmulation:
 
     max_range_m: float = 10.0
     min_visible_fraction: float = 0.25
-    dropout: float = 0.03
-    dropout_per_occlusion: float = 0.3
+    dropout: float = 0.02
+    dropout_per_occlusion: float = 0.15
     """Extra drop-out probability at full occlusion (scaled by the hidden fraction)."""
-    centre_jitter: float = 0.01
-    """Standard deviation of the box centre, as a fraction of the image width."""
+    centre_jitter: float = 0.0016
+    """Standard deviation of the box centre, as a fraction of the image width (1 px at 640; the cone
+    detector's measured centre error on MuJoCo frames is 0.5-1.1 px)."""
     size_jitter: float = 0.05
     """Relative standard deviation of the box size."""
 
@@ -90,17 +91,50 @@ def project_target_box(
     return x0, y0, x1, y1
 
 
+DETECTOR_CAMERA = D435Config(width=640, height=480)
+"""The colour stream the detector runs on: boxes, u, v, w and h are in its pixels, as on the robot."""
+FULL_RESOLUTION = D435Config(width=848, height=480)
+"""The D435 depth stream the robot reads the target depth from (aligned to colour)."""
+
+
+def convert_box(box: tuple[float, float, float, float], src: D435Config, dst: D435Config) -> tuple[float, ...]:
+    """A box in `src` pixels expressed in `dst` pixels (same optical centre and HFOV, possibly other aspect)."""
+    x0, y0, x1, y1 = box
+    sx, sy = dst.fx / src.fx, dst.fy / src.fy
+    return (
+        (x0 - src.cx) * sx + dst.cx,
+        (y0 - src.cy) * sy + dst.cy,
+        (x1 - src.cx) * sx + dst.cx,
+        (y1 - src.cy) * sy + dst.cy,
+    )
+
+
+def label_box(label: np.ndarray, target_label: int) -> tuple[float, float, float, float] | None:
+    """Bounding box (pixels) of the pixels that see the target, or None."""
+    rows = np.flatnonzero(np.any(label == target_label, axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(np.any(label[rows[0] : rows[-1] + 1] == target_label, axis=0))
+    return float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1)
+
+
 def emulate_detection(
     target_xy: np.ndarray,
     cam_xyz: np.ndarray,
     cam_yaw: float,
-    camera: D435Config,
     visible_fraction: float,
     read_depth: Callable[[tuple[float, float, float, float]], float | None],
     model: DetectionEmulation,
     rng: np.random.Generator,
+    visible_box: tuple[float, float, float, float] | None = None,
+    camera: D435Config = DETECTOR_CAMERA,
 ) -> EmulatedDetection:
-    """What the detector reports this frame; `read_depth(box_px)` gives the target depth at the box."""
+    """What the detector reports this frame, in `camera` pixels (the detector's colour image).
+
+    `visible_box` (in `camera` pixels) bounds the target's unoccluded pixels: a real detector boxes only the
+    visible part of a partly hidden cone, so the geometric box is cut to it. `read_depth(box_px)` gives the
+    target depth at the box.
+    """
     box = project_target_box(target_xy, cam_xyz, cam_yaw, camera)
     if box is None:
         return EmulatedDetection.missing()
@@ -112,6 +146,11 @@ def emulate_detection(
     if rng.random() < p_drop:
         return EmulatedDetection.missing(True, visible_fraction)
     x0, y0, x1, y1 = box
+    if visible_box is not None and visible_fraction < 0.95:
+        x0, y0 = max(x0, visible_box[0]), max(y0, visible_box[1])
+        x1, y1 = min(x1, visible_box[2]), min(y1, visible_box[3])
+        if x1 <= x0 or y1 <= y0:
+            x0, y0, x1, y1 = box
     w, h = (x1 - x0), (y1 - y0)
     cx = 0.5 * (x0 + x1) + noise[0] * model.centre_jitter * camera.width
     cy = 0.5 * (y0 + y1) + noise[1] * model.centre_jitter * camera.width
@@ -135,10 +174,6 @@ def emulate_detection(
     )
 
 
-FULL_RESOLUTION = D435Config(width=848, height=480)
-"""The D435 depth stream the robot reads the target depth from (aligned to colour)."""
-
-
 def full_resolution_target_depth(
     box_px: tuple[float, float, float, float],
     camera: D435Config,
@@ -153,8 +188,7 @@ def full_resolution_target_depth(
     coordinates) and returns clean z-depth.
     """
     full = FULL_RESOLUTION
-    scale = full.width / camera.width
-    x0, y0, x1, y1 = (c * scale for c in box_px)
+    x0, y0, x1, y1 = convert_box(box_px, camera, full)
     cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
     half_w = max(0.5, 0.5 * centre_fraction * (x1 - x0))
     half_h = max(0.5, 0.5 * centre_fraction * (y1 - y0))

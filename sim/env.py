@@ -19,10 +19,13 @@ from robot.platform import CONTROL_PERIOD_S, FOOTPRINT_RADIUS_M, V_MAX_MPS, V_MI
 from safety.rules import DEFAULT_LIMITS, EpisodeLimits, Outcome, episode_outcome
 from sim.d435 import D435Config, apply_depth_model
 from sim.detection_emulation import (
+    DETECTOR_CAMERA,
     DetectionEmulation,
     EmulatedDetection,
+    convert_box,
     emulate_detection,
     full_resolution_target_depth,
+    label_box,
 )
 from sim.layout import TARGET_BASE_RADIUS_M, sample_layout
 from sim.motion import ObstacleMotion
@@ -38,7 +41,7 @@ from sim.observation import (
 )
 from sim.reward import RewardConfig, RewardInputs, reward_terms
 from sim.scenarios import Scenario, load_scenario
-from sim.world import LABEL_OBSTACLE, LABEL_WALL, World, WorldConfig
+from sim.world import LABEL_OBSTACLE, LABEL_TARGET, LABEL_WALL, World, WorldConfig
 
 PEDESTRIAN_NEAR_M = 0.45
 PEDESTRIAN_FAR_M = 1.2
@@ -200,15 +203,22 @@ class CrowdNavEnv(gym.Env):
     def _sense(self) -> tuple[EmulatedDetection, np.ndarray, np.ndarray]:
         clean, label, visible_fraction = self.world.depth_frame(self.camera, self.depth_backend)
         depth = apply_depth_model(clean, self.camera, self.np_random)
-        cam_xyz, cam_yaw = self.world.camera_pose()
-        def read_depth(box_px):
-            return full_resolution_target_depth(box_px, self.camera, self.world.depth_rays, self.np_random)
+        return self.emulate_detection(label, visible_fraction, self.np_random), depth, label
 
-        detection = emulate_detection(
-            self.world.target_xy, cam_xyz, cam_yaw, self.camera, visible_fraction, read_depth,
-            self.detection_model, self.np_random,
+    def emulate_detection(
+        self, label: np.ndarray, visible_fraction: float, rng: np.random.Generator
+    ) -> EmulatedDetection:
+        """The training-time detection for the current state, given this frame's label map and visibility."""
+        cam_xyz, cam_yaw = self.world.camera_pose()
+
+        def read_depth(box_px):
+            return full_resolution_target_depth(box_px, DETECTOR_CAMERA, self.world.depth_rays, rng)
+
+        seen = label_box(label, LABEL_TARGET) if 0.0 < visible_fraction < 0.95 else None
+        return emulate_detection(
+            self.world.target_xy, cam_xyz, cam_yaw, visible_fraction, read_depth, self.detection_model, rng,
+            visible_box=None if seen is None else convert_box(seen, self.camera, DETECTOR_CAMERA),
         )
-        return detection, depth, label
 
     @staticmethod
     def _obstacle_pixels(depth: np.ndarray, label: np.ndarray) -> np.ndarray:

@@ -17,10 +17,12 @@ which is the z-depth.
 `mj_multiRay` stays the reference: `MujocoReference` builds the same scene in MuJoCo (the cone as a
 many-faceted mesh) and renders it; the tests check that both agree and `bench_prism_depth` times both.
 
-Speed notes (numpy at these sizes is bound by the ~0.5-1 us per call, so the code counts calls): arrays are
-(objects, columns) so broadcasts run along the long axis; a column's objects are sorted once and the
-picture is read off the sorted order, so no per-pixel work is done except the final repeat; buffers whose
-constant parts never change are kept by CameraRays.
+Speed notes (numpy at these sizes is bound by its ~0.5-1 us per call, so the code counts calls): arrays are
+(objects, columns) so broadcasts run along the long axis and outer products are rank-1 matmuls; a column's
+objects are sorted once and its picture is read off the sorted order, so the only per-pixel work is the
+final repeat, the floor's min and a transpose (cv2's, cache-blocked, for 848 x 480); per-camera constants
+and the run buffers are kept by CameraRays. About 0.1 ms per 48 x 80 frame where mj_multiRay takes 0.7 ms
+(see bench_prism_depth); a camera above some prism top takes the slower general path.
 """
 
 from __future__ import annotations
@@ -732,51 +734,58 @@ def random_camera_poses(scene: PrismScene, rng: np.random.Generator, count: int,
     return poses
 
 
-def _median_ms(render, poses, repeats: int, prepare=None) -> float:
-    """Median wall time of render(cam, yaw, prepared) over repeats frames cycling through poses."""
-    times = []
-    for i in range(repeats):
+def facing_target_poses(scene: PrismScene, poses, rng: np.random.Generator, spread: float = 0.35):
+    """The same camera positions turned towards the target (+- spread rad): the usual view in training."""
+    base = scene.cone.base_xy
+    return [
+        (cam, math.atan2(base[1] - cam[1], base[0] - cam[0]) + rng.uniform(-spread, spread))
+        for cam, _ in poses
+    ]
+
+
+def _bench_case(scene, reference, rays, poses, frames: int, reference_every: int) -> dict:
+    """Median wall time per frame of render_depth and of the bare mj_multiRay call, interleaved (one
+    mj_multiRay per reference_every frames) so that load on the machine weighs on both alike."""
+    geom_id = np.empty(rays.width * rays.height, np.int32)
+    dist = np.empty(rays.width * rays.height)
+    directions = [camera_ray_directions(yaw, rays) for _, yaw in poses[:: max(1, len(poses) // 10)]]
+    ours, theirs = [], []
+    for i in range(frames):
         cam, yaw = poses[i % len(poses)]
-        prepared = prepare(cam, yaw) if prepare is not None else None
         start = time.perf_counter()
-        render(cam, yaw, prepared)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
+        render_depth(scene, cam, yaw, rays, 8.0)
+        ours.append(time.perf_counter() - start)
+        if i % reference_every == 0:
+            vec = directions[(i // reference_every) % len(directions)]
+            start = time.perf_counter()
+            reference.cast(cam, vec, geom_id, dist, 8.0)
+            theirs.append(time.perf_counter() - start)
+    ours_ms, theirs_ms = statistics.median(ours) * 1e3, statistics.median(theirs) * 1e3
+    return {"prism_ms": ours_ms, "multiray_ms": theirs_ms, "speedup": theirs_ms / ours_ms}
 
 
-def bench_prism_depth(repeats: int = 300, reference_repeats: int = 60, seed: int = 0) -> dict:
-    """Median ms per frame of render_depth and of mj_multiRay on the same scenes, rays and poses.
+def bench_prism_depth(frames: int = 1000, seed: int = 0) -> dict:
+    """Median ms per frame of render_depth and of mj_multiRay on the same scenes, rays and camera positions.
 
-    Scenes: dynamic12 and room, each at the training 48 x 80 and the live 848 x 480 (a twentieth of the
-    repeats there). One core, numpy only; the camera pose changes every frame, as in training. The
-    mj_multiRay time is the call alone (ray directions prepared outside the timer), which flatters it.
+    Cases: dynamic12 and room at the training 48 x 80 (random headings, and for dynamic12 also facing the
+    target, the usual view in training, where the cone's per-pixel solve adds to the cost) and at the live
+    848 x 480 (a twentieth of the frames). One core, numpy only; the pose changes every frame. The mj_multiRay
+    time is the bare call (ray directions prepared outside the timer), which flatters it.
     """
     rng = np.random.default_rng(seed)
+    train, live = CameraRays.pinhole(**TRAIN_RAYS), CameraRays.pinhole(**LIVE_RAYS)
     results = {}
     for scene_name in ("dynamic12", "room"):
         scene = standard_scene(scene_name, rng)
         poses = random_camera_poses(scene, rng, 50)
         reference = MujocoReference(scene)
-        for res_name, intrinsics, scale in (("48x80", TRAIN_RAYS, 1), ("848x480", LIVE_RAYS, 20)):
-            rays = CameraRays.pinhole(**intrinsics)
-
-            def ours(cam, yaw, _, scene=scene, rays=rays):
-                render_depth(scene, cam, yaw, rays, 8.0)
-
-            geom_id = np.empty(rays.width * rays.height, np.int32)
-            dist = np.empty(rays.width * rays.height)
-
-            def theirs(cam, yaw, vec, reference=reference, geom_id=geom_id, dist=dist):
-                reference.cast(cam, vec, geom_id, dist, 8.0)
-
-            def directions(cam, yaw, rays=rays):
-                return camera_ray_directions(yaw, rays)
-
-            ours_ms = _median_ms(ours, poses, max(repeats // scale, 5))
-            theirs_ms = _median_ms(theirs, poses, max(reference_repeats // scale, 3), directions)
-            results[f"{scene_name}_{res_name}"] = {
-                "prism_ms": ours_ms,
-                "multiray_ms": theirs_ms,
-                "speedup": theirs_ms / ours_ms,
-            }
+        results[f"{scene_name}_48x80"] = _bench_case(scene, reference, train, poses, frames, 5)
+        if scene_name == "dynamic12":
+            facing = facing_target_poses(scene, poses, rng)
+            results[f"{scene_name}_48x80_facing_target"] = _bench_case(
+                scene, reference, train, facing, frames, 5
+            )
+        results[f"{scene_name}_848x480"] = _bench_case(
+            scene, reference, live, poses, max(frames // 20, 10), 4
+        )
     return results

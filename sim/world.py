@@ -142,7 +142,7 @@ def build_mjcf(scenario: Scenario, max_obstacles: int, rgb: D435Config | None = 
             rgba="0.15 0.15 0.15 1" group="4"/>
       <geom name="camera_body" type="box" size="0.0125 0.045 0.0125" pos="{CAMERA_FORWARD_M} 0 {CAMERA_HEIGHT_M}"
             rgba="0.6 0.6 0.6 1" contype="0" conaffinity="0" group="4" mass="0.07"/>
-      <camera name="d435" pos="{CAMERA_FORWARD_M + 0.013} 0 {CAMERA_HEIGHT_M}" xyaxes="0 -1 0 0 0 1"
+      <camera name="d435" pos="{CAMERA_FORWARD_M} 0 {CAMERA_HEIGHT_M}" xyaxes="0 -1 0 0 0 1"
               fovy="{cam_fovy:.4f}"/>
     </body>
     <camera name="top" pos="0 0 {max(hx, hy) * 2.4:.2f}" xyaxes="1 0 0 0 1 0" fovy="45"/>
@@ -258,10 +258,7 @@ class World:
         )
         delay_steps = round(cfg.actuation_latency_s / CONTROL_PERIOD_S)
         self.pending.append(target_cmd)
-        if len(self.pending) > delay_steps:
-            target_cmd = self.pending.pop(0)
-        else:
-            target_cmd = np.zeros(2)
+        target_cmd = self.pending.pop(0) if len(self.pending) > delay_steps else np.zeros(2)
         h = PHYSICS_TIMESTEP_S
         dv_max, dw_max = cfg.accel.linear_mps2 * h, cfg.accel.angular_radps2 * h
         start = self.obstacle_xy

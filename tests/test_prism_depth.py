@@ -81,7 +81,9 @@ def clear_poses(scene, rng, count, heights):
     """Poses clear of everything at the given camera heights (including above low prisms)."""
     poses = []
     for cam, yaw in random_camera_poses(scene, rng, 4 * count):
-        inside_box = np.any(np.all((cam[:2] > scene.box_min - 0.05) & (cam[:2] < scene.box_max + 0.05), axis=1))
+        inside_box = np.any(
+            np.all((cam[:2] > scene.box_min - 0.05) & (cam[:2] < scene.box_max + 0.05), axis=1)
+        )
         near_cone = np.hypot(*(cam[:2] - scene.cone.base_xy)) < 0.2 if scene.cone is not None else False
         if not inside_box and not near_cone:
             poses.append((np.array((cam[0], cam[1], heights[len(poses) % len(heights)])), yaw))
@@ -174,7 +176,11 @@ def test_target_fraction_counts_hidden_pixels():
     alone = render_depth(only_cone, (0.0, 0.0, 0.2), 0.0, TRAIN, MAX_RANGE)
     assert alone.target_pixels_visible == alone.target_pixels_unoccluded > 20
     half_hidden = PrismScene(
-        cyl_xy=[(1.0, -0.05)], cyl_radius=[0.05], cyl_height=[1.7], cyl_label=[PEDESTRIAN], cone=only_cone.cone
+        cyl_xy=[(1.0, -0.05)],
+        cyl_radius=[0.05],
+        cyl_height=[1.7],
+        cyl_label=[PEDESTRIAN],
+        cone=only_cone.cone,
     )
     frame = render_depth(half_hidden, (0.0, 0.0, 0.2), 0.0, TRAIN, MAX_RANGE)
     assert frame.target_pixels_unoccluded == alone.target_pixels_unoccluded
@@ -245,8 +251,10 @@ def test_live_resolution_matches():
 
 
 def test_bench_reports_both_renderers():
-    results = bench_prism_depth(repeats=40, reference_repeats=20)
-    assert set(results) == {"dynamic12_48x80", "dynamic12_848x480", "room_48x80", "room_848x480"}
+    results = bench_prism_depth(frames=60)
+    assert set(results) == {
+        "dynamic12_48x80", "dynamic12_48x80_facing_target", "dynamic12_848x480", "room_48x80", "room_848x480"
+    }  # fmt: skip
     for row in results.values():
         assert row["prism_ms"] > 0 and row["multiray_ms"] > 0
         assert row["speedup"] > 1.0  # ours must beat the reference it replaces
@@ -261,7 +269,12 @@ def test_cone_seen_from_above_its_apex():
     )  # fmt: skip
     rays = CameraRays.pinhole(40, 60, 10.0, 5.0, 20.0, 30.0)
     reference = MujocoReference(scene)
-    poses = (((0.47, 0.0, 0.45), 0.0), ((0.35, 0.0, 0.9), 0.1), ((0.52, -0.03, 0.45), 1.0), ((0.5, 0.0, 0.5), 0.3))
+    poses = (
+        ((0.47, 0.0, 0.45), 0.0),
+        ((0.35, 0.0, 0.9), 0.1),
+        ((0.52, -0.03, 0.45), 1.0),
+        ((0.5, 0.0, 0.5), 0.3),
+    )
     for cam, yaw in poses:
         frame, _, ref_label = assert_matches_reference(scene, reference, np.array(cam), yaw, rays)
         assert np.count_nonzero(ref_label == TARGET) > 20

@@ -337,6 +337,9 @@ class BaseCore:
             return False
         self._faults.clear()
         self._state = BaseState.CLEARING
+        # A controller cut off by the fault (bus-off) gets its timeouts afresh to show it is back.
+        self._last_encoder = max(self._last_encoder, now)
+        self._last_heartbeat = max(self._last_heartbeat, now)
         self._clear_deadline = now + self.config.clear_timeout_s
         self._command_stamp = None
         self._wheels = ZERO_WHEELS

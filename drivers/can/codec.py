@@ -183,9 +183,11 @@ def decode_message(msg: can.Message, accept: Collection[str]) -> DecodeResult:
 
 
 def encode_message(name: str, signals: Mapping[str, float]) -> can.Message:
-    """A ready-to-send frame: signals encoded by the DBC (strict ranges), checksum filled in last."""
+    """A ready-to-send frame: signals encoded by the DBC (strict ranges), checksum filled in last.
+
+    Signals not given are 0 (flags clear), so a sender names only what it sets."""
     spec = database().get_message_by_name(name)
-    values = dict(signals)
+    values = {signal.name: 0 for signal in spec.signals} | dict(signals)
     values["Checksum"] = 0
     data = bytearray(spec.encode(values, scaling=True, strict=True))
     data[-1] = frame_checksum(spec.frame_id, bytes(data[:-1]))

@@ -44,8 +44,8 @@ from policy.detection.target_depth import target_depth_from_box
 from robot.platform import CAMERA_FORWARD_M, FOOTPRINT_RADIUS_M
 from sim.d435 import D435Config, apply_depth_model
 from sim.detection_emulation import (
+    DETECTOR_CAMERA,
     EmulatedDetection,
-    emulate_detection,
     full_resolution_target_depth,
     project_target_box,
 )
@@ -68,7 +68,8 @@ PRECISION_TARGET = 0.98
 
 @dataclass(frozen=True)
 class SimEvalConfig:
-    """Which frames to render. The full set takes about 1-2 minutes on one core; `quick()` about 10 s."""
+    """Which frames to render. The full set (~560 frames) takes 40-60 s on one core, `quick()` (~50) about 6 s;
+    rendering a 640x480 frame costs 50-90 ms of that."""
 
     scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
     seeds: tuple[int, ...] = (0, 1, 2, 3)
@@ -493,16 +494,14 @@ def measure_frame(
 
 def _emulate(record: FrameRecord, env: CrowdNavEnv, rgb_cam: D435Config, rng: np.random.Generator) -> None:
     """The training-time emulated detection on this frame, called exactly as `CrowdNavEnv._sense` calls it."""
-    world, camera = env.world, env.camera
-    _, _, visible_fraction = world.depth_frame(camera, env.depth_backend)
+    world, camera = env.world, DETECTOR_CAMERA
+    _, label, visible_fraction = world.depth_frame(env.camera, env.depth_backend)
     cam_xyz, cam_yaw = world.camera_pose()
 
     def read_depth(box_px: tuple[float, float, float, float]) -> float | None:
         return full_resolution_target_depth(box_px, camera, world.depth_rays, rng)
 
-    emulated: EmulatedDetection = emulate_detection(
-        world.target_xy, cam_xyz, cam_yaw, camera, visible_fraction, read_depth, env.detection_model, rng
-    )
+    emulated: EmulatedDetection = env.emulate_detection(label, visible_fraction, rng)
     record.emulated_visible_fraction = visible_fraction
     record.emulated_detected = emulated.detected
     if emulated.detected:

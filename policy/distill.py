@@ -1,0 +1,221 @@
+"""Privileged-teacher distillation (DAgger) into the depth student: the fast variant of the shipped policy.
+
+The student is exactly the deployed network (depth CNN + SAN + TD3 actor) and sees only what the robot sees.
+The teacher (`policy.teacher`) sees the true state. Each DAgger round rolls out a mixture (the teacher acts
+with probability beta, else the student), labels every visited student observation with the teacher's
+action, and regresses the student's actor (and through it the CNN and SAN) onto the aggregated labels.
+Rolling out the student itself is what lets it learn to recover from its own mistakes.
+
+The result is a `san-td3` policy checkpoint; `sanav train --init-from` can fine-tune it with TD3.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from policy.checkpoint import save_policy
+from policy.networks import ActionScaler, obs_to_tensors
+from policy.replay_buffer import dequantise_depth, quantise_depth
+from policy.teacher import PrivilegedTeacher, TeacherConfig
+
+DEFAULT_MIX = ("dynamic12", "dynamic8", "dynamic4", "static4", "crossing8", "crossing12", "room_static",
+               "room_crossing", "room_toward")
+
+
+@dataclass
+class DistillConfig:
+    """DAgger settings (ours)."""
+
+    scenarios: tuple[str, ...] = DEFAULT_MIX
+    seed: int = 0
+    rounds: int = 12
+    steps_per_round: int = 12_000
+    beta_schedule: tuple[float, ...] = (1.0, 0.5, 0.3, 0.2, 0.1)
+    """Teacher share per round; later rounds use the last value, then 0 after the schedule's length x 2."""
+    updates_per_round: int = 1500
+    batch_size: int = 256
+    lr: float = 3e-4
+    capacity: int = 400_000
+    eval_episodes: int = 30
+    eval_scenario: str = "dynamic12"
+    num_threads: int = 2
+    hours: float | None = None
+    cnn: str = "default"
+
+
+def teacher_for(env) -> PrivilegedTeacher:
+    """Planner settings per scenario: fast pedestrians need a longer look-ahead."""
+    fast = env.scenario.obstacles.speed_max_mps > 0.5
+    config = TeacherConfig(horizon_s=2.5, uncertainty_mps=0.1) if fast else TeacherConfig()
+    return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
+
+
+@dataclass
+class Dataset:
+    """Aggregated (student observation, teacher action) pairs; depth stored once as uint8."""
+
+    capacity: int
+    depth_hw: tuple[int, int]
+    depth_max_m: float
+    size: int = 0
+    cursor: int = 0
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        h, w = self.depth_hw
+        n = self.capacity
+        self.arrays = {
+            "depth": np.zeros((n, h, w), np.uint8),
+            "target": np.zeros((n, 7), np.float32),
+            "target_history": np.zeros((n, 20, 3), np.float32),
+            "action_history": np.zeros((n, 20, 2), np.float32),
+            "history_mask": np.zeros((n, 20), np.float32),
+            "label": np.zeros((n, 2), np.float32),
+        }
+
+    def add(self, obs: dict[str, np.ndarray], label: np.ndarray) -> None:
+        i = self.cursor
+        self.arrays["depth"][i] = quantise_depth(obs["depth"], self.depth_max_m)
+        for key in ("target", "target_history", "action_history", "history_mask"):
+            self.arrays[key][i] = obs[key]
+        self.arrays["label"][i] = label
+        self.cursor = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, rng: np.random.Generator, batch: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        idx = rng.integers(0, self.size, batch)
+        obs = {k: self.arrays[k][idx] for k in ("target", "target_history", "action_history", "history_mask")}
+        obs["depth"] = dequantise_depth(self.arrays["depth"][idx], self.depth_max_m)
+        return obs, self.arrays["label"][idx]
+
+
+class Distiller:
+    """DAgger loop; writes `policy.pt`, `best_policy.pt`, `distill_log.csv` and `summary.json` to the run folder."""
+
+    def __init__(self, config: DistillConfig, run_dir: Path) -> None:
+        from policy.trainer import TrainConfig, make_agent
+        from sim.env import CrowdNavEnv
+
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(config.num_threads)
+        self.rng = np.random.default_rng(config.seed)
+        self.envs = {name: CrowdNavEnv(scenario=name) for name in config.scenarios}
+        self.teachers = {name: teacher_for(env) for name, env in self.envs.items()}
+        first = next(iter(self.envs.values()))
+        self.agent = make_agent(TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn), first.spec_obs)
+        self.scaler = ActionScaler()
+        self.optimizer = torch.optim.Adam([*self.agent.encoder.parameters(), *self.agent.actor.parameters()], lr=config.lr)
+        self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m)
+        self.best = -1.0
+
+    def beta(self, round_index: int) -> float:
+        schedule = self.config.beta_schedule
+        if round_index < len(schedule):
+            return schedule[round_index]
+        return schedule[-1] if round_index < 2 * len(schedule) else 0.0
+
+    def collect(self, steps: int, beta: float) -> dict[str, int]:
+        outcomes: dict[str, int] = {}
+        done = 0
+        while done < steps:
+            name = self.config.scenarios[int(self.rng.integers(len(self.config.scenarios)))]
+            env, teacher = self.envs[name], self.teachers[name]
+            obs, _ = env.reset(seed=int(self.rng.integers(1 << 31)))
+            use_teacher = self.rng.random() < beta  # per-episode mixture keeps each rollout coherent
+            while True:
+                label = teacher.act(env.privileged_state())
+                self.data.add(obs, label)
+                action = label if use_teacher else self.agent.act(obs)
+                obs, _r, terminated, truncated, info = env.step(action)
+                done += 1
+                if terminated or truncated:
+                    outcomes[info["outcome"]] = outcomes.get(info["outcome"], 0) + 1
+                    break
+        return outcomes
+
+    def train(self, updates: int) -> float:
+        losses = []
+        for _ in range(updates):
+            obs, label = self.data.sample(self.rng, self.config.batch_size)
+            tensors = obs_to_tensors(obs)
+            predicted = self.agent.actor(self.agent.encoder(tensors))
+            target = self.scaler.to_normalised(torch.as_tensor(label))
+            loss = F.mse_loss(predicted, target)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.item())
+        # The TD3 targets start from the distilled networks, so a fine-tune begins consistent.
+        self.agent.encoder_target.load_state_dict(self.agent.encoder.state_dict())
+        self.agent.actor_target.load_state_dict(self.agent.actor.state_dict())
+        return float(np.mean(losses))
+
+    def evaluate(self) -> float:
+        from policy.evaluation import run_episode
+        from sim.env import CrowdNavEnv
+
+        env = self.envs.get(self.config.eval_scenario) or CrowdNavEnv(scenario=self.config.eval_scenario)
+
+        class Student:
+            name = "student"
+
+            def __init__(self, agent):
+                self.agent = agent
+
+            def reset(self):
+                pass
+
+            def act(self, obs):
+                return self.agent.act(obs)
+
+        outcomes = [run_episode(env, Student(self.agent), i, 20_000 + i).outcome for i in range(self.config.eval_episodes)]
+        return float(np.mean([o == "success" for o in outcomes]))
+
+    def run(self) -> dict[str, Any]:
+        cfg = self.config
+        start = time.monotonic()
+        budget = cfg.hours * 3600 if cfg.hours else math.inf
+        log_path = self.run_dir / "distill_log.csv"
+        for r in range(cfg.rounds):
+            if time.monotonic() - start > budget:
+                break
+            beta = self.beta(r)
+            t0 = time.monotonic()
+            outcomes = self.collect(cfg.steps_per_round, beta)
+            t1 = time.monotonic()
+            loss = self.train(cfg.updates_per_round)
+            t2 = time.monotonic()
+            success = self.evaluate()
+            row = {"round": r, "beta": beta, "dataset": self.data.size, "bc_loss": loss,
+                   "rollout_outcomes": json.dumps(outcomes), f"eval_success_{cfg.eval_scenario}": success,
+                   "collect_s": round(t1 - t0, 1), "train_s": round(t2 - t1, 1),
+                   "wall_clock_s": round(time.monotonic() - start, 1)}
+            new = not log_path.exists()
+            with log_path.open("a", newline="") as fh:
+                writer = csv.DictWriter(fh, fieldnames=list(row))
+                if new:
+                    writer.writeheader()
+                writer.writerow(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+            extra = {"recipe": "dagger-distillation", "round": r, "eval_success": success,
+                     "wall_clock_s": time.monotonic() - start, "config": asdict(cfg)}
+            save_policy(self.run_dir / "policy.pt", "san-td3", self.agent, extra)
+            if success >= self.best:
+                self.best = success
+                save_policy(self.run_dir / "best_policy.pt", "san-td3", self.agent, extra)
+        summary = {"best_eval_success": self.best, "wall_clock_s": time.monotonic() - start, "dataset": self.data.size}
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
