@@ -21,7 +21,7 @@ DEFAULT_POLICY = "scripted"
 
 
 def _fail(message: str, code: int = 2) -> None:
-    err_console.print(f"[bold red]error:[/] {message}")
+    err_console.print(f"[bold red]error:[/] {message}", soft_wrap=True, highlight=False)
     raise typer.Exit(code)
 
 
@@ -195,6 +195,27 @@ def distill(
     console.print(Distiller(cfg, run_dir).run())
 
 
+@app.command()
+def export(
+    policy: Annotated[Path, typer.Argument(help="A san-td3 or td3 policy checkpoint.")],
+    out: Annotated[Path, typer.Option(help="ONNX file to write.")] = Path("out/policy.onnx"),
+) -> None:
+    """Export the actor (CNN + SAN + head) to ONNX and check onnxruntime against torch."""
+    import warnings
+
+    from policy.checkpoint import CheckpointError
+    from policy.export import compare_with_torch, export_onnx
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            path = export_onnx(policy, out)
+    except CheckpointError as exc:
+        _fail(str(exc))
+    diff = compare_with_torch(policy, path)
+    console.print(f"wrote {path}; onnxruntime vs torch max |difference| = {diff:.2e}")
+
+
 @bench_app.command("sim")
 def bench_sim(
     scenario: Annotated[str, typer.Option()] = "dynamic12",
@@ -217,6 +238,54 @@ def bench_sim(
     console.print(table)
     if json_path:
         json_path.write_text(json.dumps(result, indent=2))
+
+
+def _print_bench(title: str, result: dict, fmt: str = "{:.2f}") -> None:
+    table = Table(title=title)
+    table.add_column("measure")
+    table.add_column("median", justify="right")
+    table.add_column("runs", justify="right")
+    for key, value in result.items():
+        if isinstance(value, dict) and "median" in value:
+            table.add_row(key, fmt.format(value["median"]), ", ".join(fmt.format(v) for v in value["runs"]))
+        elif not isinstance(value, dict | list):
+            table.add_row(key, str(value), "")
+    console.print(table)
+
+
+@bench_app.command("policy")
+def bench_policy_cmd(
+    runs: Annotated[int, typer.Option(help="Runs; the median is reported.")] = 5,
+    threads: Annotated[int, typer.Option(help="torch threads.")] = 2,
+    json_path: Annotated[Path | None, typer.Option("--json")] = None,
+) -> None:
+    """TD3 updates/s at batch 128 and 256, one decision's latency, the paper CNN's forward on 720x1280."""
+    from policy.bench import bench_policy
+
+    result = bench_policy(runs=runs, num_threads=threads)
+    _print_bench("sanav bench policy (default config)", result)
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=2))
+
+
+@bench_app.command("detection")
+def bench_detection_cmd(
+    quick: Annotated[bool, typer.Option(help="The small frame set (seconds instead of a minute).")] = False,
+    json_path: Annotated[Path | None, typer.Option("--json")] = None,
+) -> None:
+    """Cone detector on MuJoCo frames (precision, recall, IoU, depth error by distance), and its latency."""
+    from policy.detection.bench import run_detection_benchmarks
+    from policy.detection.sim_eval import run_sim_detection_eval
+
+    result = run_sim_detection_eval(quick=quick)
+    for line in result["table"]:
+        console.print(line, highlight=False, soft_wrap=True)
+    timing = run_detection_benchmarks()
+    console.print(timing)
+    if json_path:
+        result.pop("frames", None)
+        json_path.write_text(json.dumps({"sim_eval": {k: v for k, v in result.items() if k != "table"},
+                                         "timing": timing}, indent=2, default=str))
 
 
 def main() -> None:

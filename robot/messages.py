@@ -209,7 +209,10 @@ class Image(Message, kw_only=True):
         if encoding not in IMAGE_ENCODINGS:
             raise EncodeError(RejectReason.OUT_OF_RANGE, f"unknown image encoding {encoding!r}")
         dtype, _ = IMAGE_ENCODINGS[encoding]
-        contiguous = np.ascontiguousarray(array, dtype=np.dtype(dtype))
+        if array.dtype != np.dtype(dtype):
+            # No silent casts: float metres passed as z16 would truncate to whole metres.
+            raise EncodeError(RejectReason.OUT_OF_RANGE, f"{encoding} needs {dtype} pixels, got {array.dtype}")
+        contiguous = np.ascontiguousarray(array)
         if depth_scale is None:
             depth_scale = D435_DEPTH_SCALE_M if encoding in DEPTH_ENCODINGS else 0.0
         image = cls(

@@ -522,4 +522,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the imported module's main, not this `__main__` copy: node classes must subclass robot.runtime.Node.
+    from robot.runtime import main as _main
+
+    sys.exit(_main())

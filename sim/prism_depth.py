@@ -192,6 +192,7 @@ class CameraRays:
         self.inv_v = np.full(self.height, _INF)  # 1 / v for rays going down, inf for the others
         down = self.v > 0
         self.inv_v[down] = 1.0 / self.v[down]
+        self.inv_v_down = np.where(down, self.inv_v, 0.0)  # 1 / v for rays going down, 0 for the others
         self.ones = np.ones(self.width)
         self.column = np.arange(self.width)
         self.u_list = self.u.tolist()
@@ -366,9 +367,23 @@ def render_depth(
             rays, cam_z, t_in, obj_height, obj_label, obj_cyl, floor_row, floor_label
         )
     else:
-        depth, label, index = _paint_general(
-            rays, cam_z, max_range, t_in.T, t_out.T, obj_height, obj_label, obj_cyl, floor_row, floor_label
+        painted = _paint_with_caps(
+            rays, cam_z, max_range, t_in, t_out, obj_height, obj_label, obj_cyl, floor_row, floor_label
         )
+        if painted is None:  # a low prism's footprint overlaps another's along some column
+            painted = _paint_general(
+                rays,
+                cam_z,
+                max_range,
+                t_in.T,
+                t_out.T,
+                obj_height,
+                obj_label,
+                obj_cyl,
+                floor_row,
+                floor_label,
+            )
+        depth, label, index = painted
 
     visible = unoccluded = 0
     if scene.cone is not None:
@@ -420,6 +435,77 @@ def _paint_below_tops(rays, cam_z, t_in, obj_height, obj_label, obj_cyl, floor_r
     label = cv2.transpose(run_label.ravel().repeat(counts).reshape(width, height))
     index = None
     if run_index is not None:
+        index = cv2.transpose(run_index.ravel().repeat(counts).reshape(width, height))
+    return depth, label, index
+
+
+def _paint_with_caps(
+    rays, cam_z, max_range, t_in, t_out, obj_height, obj_label, obj_cyl, floor_row, floor_label
+):
+    """The camera is above some prism tops (t_in, t_out: (n, W)); None if this method cannot be exact here.
+
+    Object j covers rows [top_j, bottom_j): from where its ray enters below its top, or for a low prism where
+    it comes down onto its cap before leaving, to its floor line. Sorted by entry distance, the floor lines
+    still move up with distance, so row r shows the first object j* whose top is <= r (M_j = min(top of
+    objects 0..j) <= r) if r is above j*'s floor line, and else the floor or nothing: per object, the runs
+    [M_j, e_j) object, [e_j, g_j) nothing, [g_j, M_(j-1)) floor (and above M_last nothing or floor, as
+    rays there pass over everything). That entry order is the order of the hits
+    unless a low prism's footprint overlaps a later one along the ray (its cap can then lie behind the other's
+    side): then None, and the caller takes _paint_general.
+    """
+    width, height = rays.width, rays.height
+    n = len(t_in)
+    order = t_in.argsort(axis=0, kind="stable")
+    flat = order * width + rays.column
+    t_sorted, t_leave = t_in.ravel()[flat], t_out.ravel()[flat]
+    over = (cam_z - obj_height).take(order)
+    low = over > 0.0
+    if n > 1:
+        low_leave = np.where(low, t_leave, -_INF)
+        if (t_sorted[1:] < np.maximum.accumulate(low_leave, axis=0)[:-1]).any():
+            return None
+    missed = t_sorted == _INF
+    # A low prism's cap rows end where its ray leaves the footprint (or at max_range).
+    t_far = np.where(low, np.minimum(t_leave, max_range), t_sorted)
+    top = rays.rows.below(over / t_far)
+    top[missed] = height
+    first_top = np.minimum.accumulate(top, axis=0)
+    prev_top = np.empty_like(first_top)  # M_(j-1), with M_(-1) = H
+    prev_top[0] = height
+    prev_top[1:] = first_top[:-1]
+    bottom = rays.rows.upto(cam_z / t_sorted)
+    end = np.minimum(np.maximum(bottom, first_top), prev_top)
+    floor_start = np.minimum(np.maximum(end, floor_row), prev_top)
+
+    # Runs per column: nothing, floor (above every object: rays passing over all of them), then per object
+    # (farthest first) object, nothing, floor.
+    bounds = np.empty((width, 3 * n + 3), np.int64)
+    bounds[:, 0] = 0
+    np.minimum(first_top[-1], floor_row, out=bounds[:, 1])
+    bounds[:, 2 : 3 * n + 2 : 3] = first_top[::-1].T
+    bounds[:, 3 : 3 * n + 2 : 3] = end[::-1].T
+    bounds[:, 4 : 3 * n + 2 : 3] = floor_start[::-1].T
+    bounds[:, -1] = height
+    counts = (bounds[:, 1:] - bounds[:, :-1]).ravel()
+    run_t = np.full((width, 3 * n + 2), _INF)
+    run_t[:, 2::3] = t_sorted[::-1].T
+    run_t[:, 1::3] = 0.0
+    run_offset = np.zeros((width, 3 * n + 2))
+    run_offset[:, 2::3] = np.maximum(over, 0.0)[::-1].T
+    run_offset[:, 1::3] = cam_z
+    run_label = np.zeros((width, 3 * n + 2), np.int8)
+    run_label[:, 2::3] = obj_label.take(order[::-1]).T
+    run_label[:, 1::3] = floor_label
+    # depth = max(t_in, offset / v): sides (offset 0), caps (offset cam_z - h) and the floor (t 0, cam_z).
+    col_offset = run_offset.ravel().repeat(counts).reshape(width, height)
+    col_offset *= rays.inv_v_down
+    col_depth = np.maximum(run_t.ravel().repeat(counts).reshape(width, height), col_offset)
+    depth = cv2.transpose(col_depth.astype(np.float32))
+    label = cv2.transpose(run_label.ravel().repeat(counts).reshape(width, height))
+    index = None
+    if obj_cyl is not None:
+        run_index = np.full((width, 3 * n + 2), -1, np.int16)
+        run_index[:, 2::3] = obj_cyl.take(order[::-1]).T
         index = cv2.transpose(run_index.ravel().repeat(counts).reshape(width, height))
     return depth, label, index
 

@@ -14,6 +14,8 @@ fresh command.
 from __future__ import annotations
 
 import math
+import threading
+import time
 import uuid
 from collections.abc import Callable
 
@@ -319,3 +321,44 @@ def test_ranger_silence_is_stale_and_drops_are_counted(bench_factory):
     assert bench.ranger.core.reading(last_fresh + 0.15).stale is False
     assert bench.ranger.core.reading(last_fresh + 0.151).stale
     assert last_fresh <= silent_from
+
+
+# -- real time --------------------------------------------------------------------------------------------
+def test_real_time_loops_drive_and_stop():
+    """The `run` loops on threads with the monotonic clock, as the hil profile runs them. Scheduling on a
+    loaded machine adds jitter, so the deadman bound here has 150 ms of slack; lockstep tests above are exact."""
+    channel = f"test-hil-can-rt-{uuid.uuid4().hex}"
+    world = open_world()
+    rig = HilRig(channel, world, time.monotonic)
+    base_bus, range_bus = VirtualBus(channel=channel), VirtualBus(channel=channel)
+    base = BaseDriver(base_bus, time.monotonic)
+    ranger = UltrasonicDriver(range_bus, time.monotonic)
+    readings: list = []
+    stop = threading.Event()
+    threads = [
+        threading.Thread(target=rig.run, args=(stop,)),
+        threading.Thread(target=base.run, args=(stop,)),
+        threading.Thread(target=ranger.run, args=(stop, readings.append)),
+    ]
+    for thread in threads:
+        thread.start()
+    try:
+        start = time.monotonic()
+        while time.monotonic() - start < 0.8:
+            base.command(0.3, 0.0)
+            last = time.monotonic()
+            time.sleep(COMMAND_PERIOD_S)
+        time.sleep(0.6)
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(timeout=2.0)
+        for bus in (base_bus, range_bus):
+            bus.shutdown()
+        rig.close()
+    assert not any(thread.is_alive() for thread in threads)
+    assert base.status().faults == frozenset(), base.status().faults
+    assert world.robot_pose[0] - START_XY[0] > 0.1, "it drove"
+    stopped = [t for t, left, right in rig.motor.applied_log if t > last and left == right == 0.0]
+    assert stopped and stopped[0] - last <= DEADMAN_BOUND_S + 0.15, f"{stopped[0] - last:.3f} s"
+    assert len(readings) >= 10 and not readings[-1].stale

@@ -142,6 +142,11 @@ def test_from_array_fixes_layout_and_rejects_wrong_shapes() -> None:
     assert caught.value.reason is RejectReason.WRONG_SIZE
     with pytest.raises(EncodeError, match="unknown image encoding"):
         Image.from_array(np.zeros((4, 4), np.uint8), "jpeg")
+    with pytest.raises(EncodeError, match="needs <u2 pixels, got float32"):
+        Image.from_array(np.full((4, 4), 1.7, np.float32), "z16")
+    swapped = np.arange(6, dtype=">u2").reshape(2, 3)
+    with pytest.raises(EncodeError, match="needs <u2"):
+        Image.from_array(swapped, "z16")
 
 
 def mutated(message: Message, **changes: object) -> bytes:

@@ -17,18 +17,23 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgspec
 import pytest
 import zenoh
 
 from robot.messages import Heartbeat
 from robot.runtime import (
     PROFILE_NAMES,
+    Node,
+    NodeContext,
+    Profile,
     ProfileError,
     RateSchedule,
     SystemdNotifier,
     load_profile,
     notify_address,
     resolve_node,
+    run_node,
 )
 from robot.session import router_in_process, subscribe
 from robot.topics import HEARTBEAT, liveliness_key
@@ -238,7 +243,8 @@ def test_node_heartbeats_notifies_and_stops_on_sigterm(
                                                        history=True)
     node = start_node(tmp_path, router, notify_socket, rate_hz=50.0)
     try:
-        assert wait_until(lambda: len(beats) >= 10), node.stderr.read1().decode() if node.poll() else "no heartbeats"
+        assert wait_until(lambda: len(beats) >= 10 or node.poll() is not None)
+        assert node.poll() is None, node.stderr.read().decode()
         assert zenoh.SampleKind.PUT in alive
         sequences = [beat.seq for beat in beats]
         loops = [beat.loop_seq for beat in beats]
@@ -303,3 +309,61 @@ def test_watchdog_pings_at_half_the_period_and_stop_when_the_loop_hangs(
     assert 0.18 <= sorted(intervals)[len(intervals) // 2] <= 0.3, intervals
     assert max(beat.loop_seq for beat in beats) == 75
     assert [line for _, line in notify_socket.messages].count("READY=1") == 1
+
+
+# --- run_node in this process --------------------------------------------------------------------------------
+
+
+class CountingNode(Node):
+    """Stops itself after a few ticks; records the hooks it saw."""
+
+    name = "counting"
+
+    def __init__(self, options=None) -> None:
+        super().__init__(options)
+        self.calls: list[str] = []
+        self.fail = bool(self.options.get("fail"))
+
+    def setup(self, ctx: NodeContext) -> None:
+        self.calls.append("setup")
+
+    def step(self, ctx: NodeContext) -> None:
+        self.calls.append("step")
+        if self.fail:
+            raise RuntimeError("broken step")
+        if self.calls.count("step") == 5:
+            ctx.request_stop()
+
+    def teardown(self, ctx: NodeContext) -> None:
+        self.calls.append("teardown")
+
+
+def in_process_profile(router: str) -> Profile:
+    return load_profile("sim").with_router(router)
+
+
+def test_run_node_in_process_stops_on_request(router: str, watcher: zenoh.Session) -> None:
+    beats: list[Heartbeat] = []
+    subscriber = subscribe(watcher, HEARTBEAT, "sim", beats.append, node="counting")
+    time.sleep(0.1)
+    node = CountingNode()
+    assert run_node(node, in_process_profile(router), rate_hz=100.0, notifier=SystemdNotifier({})) == 0
+    assert node.calls == ["setup", *["step"] * 5, "teardown"]
+    assert wait_until(lambda: len(beats) >= 1, 2.0)
+    assert beats[0].loop_seq == 1 and beats[0].node == "counting"
+    subscriber.undeclare()
+
+
+def test_run_node_exits_1_after_repeated_step_errors(router: str) -> None:
+    node = CountingNode({"fail": True})
+    code = run_node(node, in_process_profile(router), rate_hz=200.0, notifier=SystemdNotifier({}),
+                    max_consecutive_errors=5)
+    assert code == 1 and node.calls == ["setup", *["step"] * 5, "teardown"]
+
+
+def test_run_node_without_router_exits_1() -> None:
+    from robot.session import free_endpoint
+
+    profile = msgspec.structs.replace(load_profile("sim").with_router(free_endpoint()),
+                                      timeouts=msgspec.structs.replace(load_profile("sim").timeouts, connect_s=0.0))
+    assert run_node(CountingNode(), profile, notifier=SystemdNotifier({})) == 1

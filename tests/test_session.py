@@ -194,3 +194,15 @@ def test_router_in_its_own_process() -> None:
         first.close()
         second.close()
     assert router.process is not None and router.process.returncode == 0, "SIGTERM stops the router cleanly"
+
+
+def test_camera_transport_benchmark_smoke() -> None:
+    from robot.bench_transport import bench_camera_transport
+
+    result = bench_camera_transport(seconds=1.0, warmup_s=0.2)
+    for stream in ("color", "depth"):
+        numbers = result[stream]
+        assert numbers["bad_frames"] == 0 and numbers["rejected"] == {}
+        assert numbers["delivered_fraction"] >= 0.9, numbers
+        assert numbers["latency_to_callback_ms"]["p50"] < 100.0, numbers
+    assert result["color"]["payload_bytes"] > 848 * 480 * 3 > result["depth"]["payload_bytes"] > 848 * 480 * 2

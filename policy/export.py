@@ -1,0 +1,83 @@
+"""`sanav export`: the deployed actor (depth CNN + SAN + TD3 actor head) as an ONNX model.
+
+The exported graph takes the observation arrays the policy service builds and returns the raw command
+(v m/s, w rad/s), so a robot can run it with onnxruntime and no torch.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from policy.checkpoint import CheckpointError, load_agent
+from policy.networks import OBS_KEYS, ActionScaler
+
+INPUT_NAMES = list(OBS_KEYS)
+OUTPUT_NAME = "action"
+
+
+class ExportedActor(nn.Module):
+    """Observation tensors in, raw action out; what runs on the robot."""
+
+    def __init__(self, encoder: nn.Module, actor: nn.Module) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.actor = actor
+        scaler = ActionScaler()
+        self.register_buffer("centre", torch.as_tensor(scaler.centre, dtype=torch.float32))
+        self.register_buffer("half_range", torch.as_tensor(scaler.half_range, dtype=torch.float32))
+
+    def forward(self, depth, target, target_history, action_history, history_mask):
+        obs = {"depth": depth, "target": target, "target_history": target_history,
+               "action_history": action_history, "history_mask": history_mask}
+        return self.centre + self.actor(self.encoder(obs)).clamp(-1.0, 1.0) * self.half_range
+
+
+def example_inputs(agent, batch: int = 1) -> tuple[torch.Tensor, ...]:
+    cfg = agent.encoder.config
+    h, w = cfg.depth_hw
+    n = cfg.history_len
+    generator = torch.Generator().manual_seed(0)
+    mask = torch.ones(batch, n)
+    mask[:, : n // 2] = 0.0
+    return (
+        torch.rand(batch, h, w, generator=generator) * cfg.depth_max_m,
+        torch.rand(batch, 7, generator=generator),
+        torch.rand(batch, n, 3, generator=generator) * 2 - 1,
+        torch.rand(batch, n, 2, generator=generator),
+        mask,
+    )
+
+
+def export_onnx(policy_path: str | Path, out_path: str | Path) -> Path:
+    """Write the actor of a san-td3 / td3 policy checkpoint to ONNX (batch dimension dynamic)."""
+    algo, agent = load_agent(policy_path)
+    if algo not in ("san-td3", "td3"):
+        raise CheckpointError(f"policy {policy_path}: export supports san-td3 and td3 actors, not {algo}")
+    model = ExportedActor(agent.encoder, agent.actor).eval()
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    dynamic = {name: {0: "batch"} for name in [*INPUT_NAMES, OUTPUT_NAME]}
+    with torch.no_grad():
+        torch.onnx.export(
+            model, example_inputs(agent, 2), str(out_path), input_names=INPUT_NAMES, output_names=[OUTPUT_NAME],
+            dynamic_axes=dynamic, opset_version=17, dynamo=False,
+        )
+    return out_path
+
+
+def compare_with_torch(policy_path: str | Path, onnx_path: str | Path, batch: int = 8) -> float:
+    """Largest absolute difference between onnxruntime and torch actions on random observations."""
+    import onnxruntime as ort
+
+    _algo, agent = load_agent(policy_path)
+    model = ExportedActor(agent.encoder, agent.actor).eval()
+    inputs = example_inputs(agent, batch)
+    with torch.no_grad():
+        expected = model(*inputs).numpy()
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    got = session.run([OUTPUT_NAME], {name: t.numpy() for name, t in zip(INPUT_NAMES, inputs, strict=True)})[0]
+    return float(np.max(np.abs(got - expected)))

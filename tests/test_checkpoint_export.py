@@ -1,0 +1,74 @@
+"""Self-describing checkpoints: clear refusals; ONNX export agrees with torch."""
+
+import dataclasses
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from policy.checkpoint import CheckpointError, load_agent, save_policy
+from policy.export import compare_with_torch, export_onnx
+from policy.networks import NetworkConfig
+from policy.trainer import TrainConfig, make_agent
+from sim.observation import ObservationSpec, observation_space
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory):
+    torch.set_num_threads(1)
+    agent = make_agent(TrainConfig(algo="san-td3", seed=3), ObservationSpec())
+    path = tmp_path_factory.mktemp("ckpt") / "policy.pt"
+    save_policy(path, "san-td3", agent, {"note": "test"})
+    return path, agent
+
+
+def test_round_trip_gives_identical_actions(policy_file):
+    path, agent = policy_file
+    _algo, loaded = load_agent(path)
+    obs = observation_space(ObservationSpec()).sample()
+    np.testing.assert_array_equal(agent.act(obs), loaded.act(obs))
+
+
+def test_mismatch_names_the_setting(policy_file):
+    path, _ = policy_file
+    other = dataclasses.replace(NetworkConfig.from_spec(ObservationSpec()), use_san=False)
+    with pytest.raises(CheckpointError, match="use_san: checkpoint has True, expected False"):
+        load_agent(path, expect_network=other)
+
+
+def test_not_a_checkpoint_is_refused_by_name(tmp_path):
+    bad = tmp_path / "weights.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(CheckpointError, match=f"policy {bad}: not a sanav checkpoint"):
+        load_agent(bad)
+    with pytest.raises(CheckpointError, match="no such file"):
+        load_agent(tmp_path / "missing.pt")
+
+
+def test_weights_that_do_not_fit_get_a_clear_message(policy_file, tmp_path):
+    path, _ = policy_file
+    data = torch.load(path, weights_only=False)
+    data["weights"]["actor"] = {k: v[..., :1] for k, v in data["weights"]["actor"].items()}
+    broken = tmp_path / "broken.pt"
+    torch.save(data, broken)
+    with pytest.raises(CheckpointError, match="weights of 'actor' do not fit"):
+        load_agent(broken)
+
+
+def test_onnx_export_matches_torch(policy_file, tmp_path):
+    path, _ = policy_file
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        onnx_path = export_onnx(path, tmp_path / "actor.onnx")
+    assert compare_with_torch(path, onnx_path) < 1e-4
+
+
+def test_eval_cli_refuses_a_bad_policy_cleanly(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"junk")
+    proc = subprocess.run([sys.executable, "-m", "robot.cli", "eval", "--policy", str(bad), "--episodes", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "not a sanav checkpoint" in proc.stderr and "Traceback" not in proc.stderr
