@@ -25,6 +25,7 @@ time; `HilRig.run` is the real-time loop for the hil profile.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 from collections.abc import Callable
@@ -122,7 +123,9 @@ def decode_wheel_command(msg: can.Message) -> WheelCommandFrame | BusErrorFrame 
     if not isinstance(result, DecodedFrame):
         return result
     s = result.signals
-    return WheelCommandFrame(s["LeftWheelSpeed"], s["RightWheelSpeed"], bool(s["ClearFaults"]), int(s["Counter"]))
+    return WheelCommandFrame(
+        s["LeftWheelSpeed"], s["RightWheelSpeed"], bool(s["ClearFaults"]), int(s["Counter"])
+    )
 
 
 def wheel_travel(dx: float, dy: float, yaw0: float, yaw1: float) -> np.ndarray:
@@ -278,10 +281,9 @@ class SimMotorController:
     def _send(self, msg: can.Message) -> None:
         if not self.transmitting:
             return
-        try:
+        # A device whose frames are not acknowledged just goes on; the driver notices the silence.
+        with contextlib.suppress(can.CanError):
             self.bus.send(msg)
-        except can.CanError:
-            pass  # a device whose frames are not acknowledged just goes on; the driver notices the silence
 
     def _send_encoder(self, now: float) -> None:
         left, right = self.ticks_at(now)
@@ -320,7 +322,9 @@ class SimMotorController:
 class SimRanger:
     """The front ranger: World.ultrasonic_range as RANGE_FRONT every 50 ms."""
 
-    def __init__(self, bus: can.BusABC, world: World, rng: np.random.Generator | None = None, period_s: float = 0.05):
+    def __init__(
+        self, bus: can.BusABC, world: World, rng: np.random.Generator | None = None, period_s: float = 0.05
+    ):
         self.bus = bus
         self.world = world
         self.rng = rng
@@ -338,20 +342,15 @@ class SimRanger:
         self._next = now + self.period_s if self._next == -math.inf else self._next + self.period_s
         reading = self.world.ultrasonic_range(self.rng)
         self.last_range_m = reading
-        if reading is None:
-            mm = NO_ECHO_MM
-        else:
-            mm = min(max(round(reading * 1000), RANGE_MIN_MM), RANGE_MAX_MM)
+        mm = NO_ECHO_MM if reading is None else min(max(round(reading * 1000), RANGE_MIN_MM), RANGE_MAX_MM)
         msg = encode_message(RANGE_FRONT, {"RangeMm": mm, "Counter": self._counter})
         self._counter = (self._counter + 1) % 256
         if self.drop_next > 0:
             self.drop_next -= 1
             return
         if self.transmitting:
-            try:
+            with contextlib.suppress(can.CanError):
                 self.bus.send(msg)
-            except can.CanError:
-                pass
 
 
 def open_world(
@@ -363,7 +362,9 @@ def open_world(
 ) -> World:
     """A World with the robot placed and no obstacles: the bench the hil devices drive."""
     world = World(load_scenario(scenario), max_obstacles=0, config=config)
-    world.reset(Layout(np.array(robot_xy, float), float(robot_yaw), np.array(target_xy, float), np.zeros((0, 2))))
+    world.reset(
+        Layout(np.array(robot_xy, float), float(robot_yaw), np.array(target_xy, float), np.zeros((0, 2)))
+    )
     return world
 
 

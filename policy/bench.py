@@ -41,11 +41,11 @@ def bench_policy(runs: int = 5, num_threads: int = 2) -> dict:
     paper = [_paper_cnn_forward_ms() for _ in range(max(1, runs // 2))]
     result = {
         "num_threads": num_threads,
-        "td3_updates_per_s[batch128]": {"median": statistics.median(updates[128]), "runs": updates[128]},
-        "td3_updates_per_s[batch256]": {"median": statistics.median(updates[256]), "runs": updates[256]},
+        "td3_updates_per_s (batch 128)": {"median": statistics.median(updates[128]), "runs": updates[128]},
+        "td3_updates_per_s (batch 256)": {"median": statistics.median(updates[256]), "runs": updates[256]},
         "act_latency_p50_ms": {"median": statistics.median(p50), "runs": p50},
         "act_latency_p99_ms": {"median": statistics.median(p99), "runs": p99},
-        "paper_cnn_forward_ms[720x1280]": {"median": statistics.median(paper), "runs": paper},
+        "paper_cnn_forward_ms (720x1280)": {"median": statistics.median(paper), "runs": paper},
         "paper_cnn_parameters": count_parameters(PaperDepthCnn()),
     }
     return result

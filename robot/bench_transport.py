@@ -49,7 +49,8 @@ def _publish(router: str, seconds: float, warmup_s: float, rate_hz: float, width
     session = open_client(router, connect_timeout_s=10.0)
     color_pub = TypedPublisher(session, CAMERA_COLOR, BENCH_ROBOT)
     depth_pub = TypedPublisher(session, CAMERA_DEPTH, BENCH_ROBOT)
-    time.sleep(0.3)  # let the subscriber's interest reach us through the router
+    if not (color_pub.wait_for_subscribers(10.0) and depth_pub.wait_for_subscribers(10.0)):
+        raise RuntimeError("no subscriber appeared")
     schedule = RateSchedule(1.0 / rate_hz, time.monotonic())
     end = time.monotonic() + warmup_s + seconds
     put_ns: list[int] = []

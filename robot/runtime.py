@@ -339,12 +339,16 @@ NODE_FACTORIES: dict[str, str] = {
 """Node name -> 'module:attribute' of its `Node` subclass (imported only when that node runs)."""
 
 
+class UnknownNodeError(LookupError):
+    pass
+
+
 def resolve_node(name_or_path: str) -> tuple[str, type[Node]]:
     """(node name, class) for a registered name or a 'package.module:Class' path."""
     target = NODE_FACTORIES.get(name_or_path, name_or_path)
     if ":" not in target:
         known = ", ".join(sorted(NODE_FACTORIES))
-        raise KeyError(f"unknown node {name_or_path!r} (known: {known}; or package.module:Class)")
+        raise UnknownNodeError(f"unknown node {name_or_path!r} (known: {known}; or package.module:Class)")
     module_name, attribute = target.split(":", 1)
     node_class = getattr(importlib.import_module(module_name), attribute)
     if not (isinstance(node_class, type) and issubclass(node_class, Node)):
@@ -516,7 +520,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return run_named_node(args.node, args.profile, router=args.router, rate_hz=args.rate)
-    except (ProfileError, KeyError, TypeError, ValueError) as exc:
+    except (ProfileError, LookupError, ImportError, TypeError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

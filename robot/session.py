@@ -240,6 +240,20 @@ class TypedPublisher(Generic[M]):
         self._publisher.put(encode(message))
         return message
 
+    @property
+    def matched(self) -> bool:
+        """Whether any subscriber to this key is known (through the router)."""
+        return bool(self._publisher.matching_status)
+
+    def wait_for_subscribers(self, timeout_s: float = 5.0) -> bool:
+        """Block until a subscriber matches (a put before that reaches nobody); False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while not self.matched:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
     def undeclare(self) -> None:
         self._publisher.undeclare()
 

@@ -49,7 +49,7 @@ def bench_sim(scenario: str = "dynamic12", steps: int = 3000, runs: int = 5, rgb
         except NotImplementedError:
             continue
         _steps_per_second(env, 200, rng)  # warm-up
-        result[f"env_steps_per_s[{backend}]"] = _summary([_steps_per_second(env, steps, rng) for _ in range(runs)])
+        result[f"env_steps_per_s ({backend} depth)"] = _summary([_steps_per_second(env, steps, rng) for _ in range(runs)])
         env.close()
     env = CrowdNavEnv(scenario=scenario)
     env.reset(seed=0)
@@ -60,6 +60,6 @@ def bench_sim(scenario: str = "dynamic12", steps: int = 3000, runs: int = 5, rgb
         for _ in range(rgb_frames):
             env.world.render_rgb(640, 480)
         rates.append(rgb_frames / (time.perf_counter() - start))
-    result["rgb_frames_per_s[640x480]"] = _summary(rates)
+    result["rgb_frames_per_s (640x480)"] = _summary(rates)
     env.close()
     return result

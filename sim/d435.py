@@ -69,26 +69,42 @@ class D435Config:
         return u, v
 
 
+_NOISE_POOL = np.random.default_rng(0x5A4E).standard_normal(1 << 20, dtype=np.float32)
+"""Standard-normal samples drawn once; each frame reads a window at a random offset (drawing 3,840 fresh
+normals per frame costs more than the rest of the depth model together)."""
+
+
+def _normal_window(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    size = int(np.prod(shape))
+    if size > _NOISE_POOL.size // 2:
+        return rng.standard_normal(shape, dtype=np.float32)
+    offset = int(rng.integers(0, _NOISE_POOL.size - size))
+    return _NOISE_POOL[offset : offset + size].reshape(shape)
+
+
 def apply_depth_model(clean_z: np.ndarray, config: D435Config, rng: np.random.Generator) -> np.ndarray:
     """The depth the camera would report for a true z-depth image (inf where nothing is hit).
 
     Returns float32 metres with 0 for no data, exactly as the D435 does, so the policy learns on the same
     encoding it will see on the robot.
     """
-    z = clean_z.astype(np.float32, copy=True)
+    far = np.float32(config.max_z_m * 2.0)
+    clean = np.minimum(clean_z, far, dtype=np.float32)  # "nothing hit" becomes a far wall
+    z = clean.copy()
     if config.noise_per_m2 > 0.0:
-        finite = np.isfinite(z)
-        zf = np.where(finite, z, np.float32(0.0))
-        noise = rng.standard_normal(z.shape, dtype=np.float32) * np.float32(config.noise_per_m2)
-        z = np.where(finite, zf + noise * zf * zf, z)
+        noise = _normal_window(rng, z.shape) * np.float32(config.noise_per_m2)
+        noise *= clean
+        noise *= clean
+        z += noise
     if config.edge_hole_probability > 0.0:
-        zz = np.where(np.isfinite(clean_z), clean_z, config.max_z_m * 2).astype(np.float32)
+        jump = clean[:, 1:] - clean[:, :-1]
         edge = np.zeros(z.shape, dtype=bool)
         # The far side of a jump is occluded from one imager: mark it.
-        edge[:, 1:] |= zz[:, 1:] - zz[:, :-1] > config.edge_jump_m
-        edge[:, :-1] |= zz[:, :-1] - zz[:, 1:] > config.edge_jump_m
-        holes = edge & (rng.random(z.shape, dtype=np.float32) < config.edge_hole_probability)
-        z[holes] = 0.0
-    invalid = ~np.isfinite(z) | (z < config.min_z_m) | (z > config.max_z_m)
-    z[invalid] = 0.0
+        edge[:, 1:] |= jump > config.edge_jump_m
+        edge[:, :-1] |= jump < -config.edge_jump_m
+        rows, cols = np.nonzero(edge)
+        if rows.size:
+            holes = rng.random(rows.size) < config.edge_hole_probability
+            z[rows[holes], cols[holes]] = 0.0
+    z[(z < config.min_z_m) | (z > config.max_z_m)] = 0.0
     return z

@@ -293,7 +293,7 @@ class CrowdNavEnv(gym.Env):
 
 def _pick_backend(requested: str) -> str:
     if requested == "auto":
-        return "mujoco"
+        return "prism"
     if requested not in ("prism", "mujoco"):
         raise ValueError(f"depth_backend {requested!r}: expected 'auto', 'prism' or 'mujoco'")
     return requested

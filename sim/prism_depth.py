@@ -22,7 +22,11 @@ Speed notes (numpy at these sizes is bound by its ~0.5-1 us per call, so the cod
 objects are sorted once and its picture is read off the sorted order, so the only per-pixel work is the
 final repeat, the floor's min and a transpose (cv2's, cache-blocked, for 848 x 480); per-camera constants
 and the run buffers are kept by CameraRays. About 0.1 ms per 48 x 80 frame where mj_multiRay takes 0.7 ms
-(see bench_prism_depth); a camera above some prism top takes the slower general path.
+(see bench_prism_depth).
+
+Three painters, all exact: _paint_below_tops when the camera is below every prism top (the robot's 0.2 m
+camera in all our worlds); _paint_with_caps when it sees some tops; _paint_general (cutting every column at
+all run boundaries, slower) when a low prism's footprint overlaps another's along a ray.
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+
+from robot.platform import CAMERA_HEIGHT_M
 
 _TINY = 1e-300
 _INF = math.inf
@@ -198,9 +204,10 @@ class CameraRays:
         self.u_list = self.u.tolist()
         self.one_u = np.stack((self.ones, self.u))  # (2, W): dirs = rotation @ one_u
         self.rows = _Grid(self.v)
-        # Without a row at v = 0 exactly, a column that misses everything (t = inf) gets its nearest object's
-        # top row count(v < -0) equal to its floor line count(v <= 0): an empty run, no special case needed.
-        self.zero_row = bool(np.any(self.v == 0.0))
+        # Without a row at (or rounding-close to) v = 0, a column that misses everything (t = inf) gets its
+        # nearest object's top row count(v < -0) equal to its floor line count(v <= 0): an empty run, no
+        # special case needed.
+        self.zero_row = bool(np.any(np.abs(self.v) < 1e-9))
         self.columns = _Grid(self.u)
         self._scratch: dict[tuple, tuple[np.ndarray | None, ...]] = {}
         self._profile_key: tuple[float, int] | None = None
@@ -315,8 +322,10 @@ def render_depth(
 ) -> DepthFrame:
     """Exact z-depth and labels of the scene seen from a level pinhole camera (see the module docstring).
 
-    The camera must be above the floor (cam_z > 0) and outside every prism. Hits beyond max_range count as
-    nothing.
+    cam_xyz: camera centre (world m); cam_yaw: heading of the optical axis (rad); rays: the camera's pixel
+    rays, built once (CameraRays.pinhole). The camera must be above the floor (cam_z > 0) and outside every
+    prism. Hits beyond max_range count as nothing (depth inf, label 0). with_index also returns which
+    cylinder each pixel shows (a few us more).
     """
     cam_x, cam_y, cam_z = float(cam_xyz[0]), float(cam_xyz[1]), float(cam_xyz[2])
     cam_xy = np.array((cam_x, cam_y))
@@ -513,7 +522,7 @@ def _paint_with_caps(
 def _paint_general(
     rays, cam_z, max_range, t_in, t_out, obj_height, obj_label, obj_cyl, floor_row, floor_label
 ):
-    """Any camera height: some prisms may show their top cap (depth (cam_z - h) / v, varying by row).
+    """Any case, also overlapping footprints seen from above (t_in, t_out: (W, n)); the slow fallback.
 
     Each (column, object) has a side run [side_top, bottom) at constant depth t_in and a cap run
     [cap_top, side_top) at depth (cam_z - h) / v; the floor is a cap run with offset cam_z. Cutting each column
@@ -635,14 +644,19 @@ def _paint_cone(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays, dirs, max_ran
     c = q0x * q0x + q0y * q0y - k2 * w0 * w0
     disc = b * b
     disc -= a * c
-    real = disc >= 0.0
-    np.maximum(disc, 0.0, out=disc)
-    sq = np.sqrt(disc, out=disc)
+    # On the real cone 0 <= z = cam_z - v t <= H, and within range: per row, t in [t_min, t_max].
     if c > 0.0:
-        # den <= 0 (entry behind) gives t = c / 1e-300, beyond t_max below: rejected.
-        den = np.subtract(sq, b, out=sq)
-        t = np.divide(c, np.maximum(den, _TINY, out=den), out=den)
+        # No real root (disc < 0) gives NaN, an entry behind the camera (den <= 0) a negative or infinite t:
+        # each fails the t range test, so no mask is needed for them.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            den = np.sqrt(disc, out=disc)
+            den -= b
+            t = np.divide(c, den, out=den)
+        ok = t >= t_min
+        ok &= t <= t_max
     else:
+        real = disc >= 0.0
+        sq = np.sqrt(np.maximum(disc, 0.0, out=disc), out=disc)
         q = -(b + np.copysign(sq, b))
         q[q == 0.0] = _TINY
         a[a == 0.0] = _TINY
@@ -651,11 +665,8 @@ def _paint_cone(cone, cam_x, cam_y, cam_z, cos_yaw, sin_yaw, rays, dirs, max_ran
         z = cam_z - rays.v[row0:row1, None] * np.minimum(roots, 1e300)
         roots[(z < 0.0) | (z > cone_h)] = _INF
         t = roots.min(axis=0)
-        real = t < _INF
-        t[~real] = 0.0
-    # On the real cone 0 <= z = cam_z - v t <= H, and within range: per row, t in [t_min, t_max].
-    ok = real & (t >= t_min)
-    ok &= t <= t_max
+        ok = (t < _INF) & (t >= t_min)
+        ok &= t <= t_max
     block = depth[row0:row1, col0:col1]
     nearest = ok & (t < block)
     np.copyto(block, t, where=nearest, casting="same_kind")
@@ -767,7 +778,6 @@ TRAIN_RAYS = dict(width=80, height=48, fx=57.8, fy=57.8, cx=40.0, cy=24.0)
 """Training depth camera: 48 x 80, colour HFOV 69.4 deg."""
 LIVE_RAYS = dict(width=848, height=480, fx=612.8, fy=612.8, cx=424.0, cy=240.0)
 """The live stack's 848 x 480 at the same field of view."""
-CAMERA_HEIGHT_M = 0.2
 
 
 def arena_walls(size_x: float, size_y: float, height: float, thickness: float = 0.1):

@@ -38,6 +38,7 @@ from robot.platform import (
 )
 from sim.d435 import D435Config
 from sim.layout import TARGET_BASE_RADIUS_M, TARGET_HEIGHT_M, Layout
+from sim.prism_depth import CameraRays, PrismScene, TargetCone, render_depth
 from sim.scenarios import Scenario
 
 LABEL_NONE, LABEL_FLOOR, LABEL_WALL, LABEL_OBSTACLE, LABEL_TARGET = 0, 1, 2, 3, 4
@@ -188,6 +189,8 @@ class World:
         self.pending: list[np.ndarray] = []  # commands waiting out the actuation latency
         self.time_s = 0.0
         self._renderer: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._scene: PrismScene | None = None
+        self._rays_cache: dict[tuple, CameraRays] = {}
 
     # -- episode ---------------------------------------------------------------------------------------
     def reset(self, layout: Layout) -> None:
@@ -195,6 +198,7 @@ class World:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.qpos_adr] = [layout.robot_xy[0], layout.robot_xy[1], layout.robot_yaw]
         self.target_xy = np.asarray(layout.target_xy, dtype=float).copy()
+        self._scene = None
         self.data.mocap_pos[self.target_mocap] = [*self.target_xy, 0.0]
         count = len(layout.obstacle_xy)
         if count > self.max_obstacles:
@@ -263,17 +267,21 @@ class World:
         dv_max, dw_max = cfg.accel.linear_mps2 * h, cfg.accel.angular_radps2 * h
         start = self.obstacle_xy
         qpos, ctrl = self.data.qpos, self.data.ctrl
-        yaw_adr = self.qpos_adr[2]
+        yaw_adr = int(self.qpos_adr[2])
+        v, w = float(self.command[0]), float(self.command[1])
+        v_goal, w_goal = float(target_cmd[0]), float(target_cmd[1])
         for k in range(1, self.substeps + 1):
-            self.command[0] += np.clip(target_cmd[0] - self.command[0], -dv_max, dv_max)
-            self.command[1] += np.clip(target_cmd[1] - self.command[1], -dw_max, dw_max)
+            # Scalar maths in plain Python: numpy's per-call overhead dominates at this size.
+            v += min(max(v_goal - v, -dv_max), dv_max)
+            w += min(max(w_goal - w, -dw_max), dw_max)
             yaw = qpos[yaw_adr]
-            ctrl[0] = self.command[0] * math.cos(yaw)
-            ctrl[1] = self.command[0] * math.sin(yaw)
-            ctrl[2] = self.command[1]
+            ctrl[0] = v * math.cos(yaw)
+            ctrl[1] = v * math.sin(yaw)
+            ctrl[2] = w
             if self.active_obstacles:
                 self._place_obstacles(start + (obstacle_xy - start) * (k / self.substeps))
             mujoco.mj_step(self.model, self.data)
+        self.command[0], self.command[1] = v, w
         self.obstacle_xy = np.asarray(obstacle_xy, dtype=float).copy()
         self.time_s += CONTROL_PERIOD_S
 
@@ -373,8 +381,39 @@ class World:
         unoccluded = int(np.count_nonzero(alone == LABEL_TARGET))
         return depth, label, (visible / unoccluded if unoccluded else 0.0)
 
+    def _prism_scene(self) -> PrismScene:
+        """The analytic renderer's view of this world, rebuilt when the obstacle count changes."""
+        scene = self._scene
+        if scene is None or len(scene.cyl_xy) != self.active_obstacles:
+            n = self.active_obstacles
+            obs = self.scenario.obstacles
+            walls = self.walls
+            scene = PrismScene(
+                cyl_xy=self.obstacle_xy[:n].copy(),
+                cyl_radius=np.full(n, obs.radius_m),
+                cyl_height=np.full(n, obs.height_m),
+                cyl_label=np.full(n, LABEL_OBSTACLE, np.int8),
+                box_min=walls[:, 0:2],
+                box_max=walls[:, 2:4],
+                box_height=walls[:, 4],
+                box_label=np.full(len(walls), LABEL_WALL, np.int8),
+                cone=TargetCone(self.target_xy.copy(), TARGET_BASE_RADIUS_M, TARGET_HEIGHT_M, LABEL_TARGET),
+                floor_label=LABEL_FLOOR,
+            )
+            self._scene = scene
+        scene.cyl_xy[:] = self.obstacle_xy[: self.active_obstacles]
+        scene.cone.base_xy[:] = self.target_xy
+        return scene
+
     def _prism_depth(self, camera: D435Config) -> tuple[np.ndarray, np.ndarray, float]:
-        raise NotImplementedError("prism backend not wired yet")
+        key = (camera.width, camera.height, camera.hfov_deg)
+        rays = self._rays_cache.get(key)
+        if rays is None:
+            rays = self._rays_cache[key] = CameraRays(*camera.ray_grid())
+        cam, yaw = self.camera_pose()
+        frame = render_depth(self._prism_scene(), cam, yaw, rays, camera.max_z_m * 2.0)
+        unoccluded = frame.target_pixels_unoccluded
+        return frame.depth, frame.label, (frame.target_pixels_visible / unoccluded if unoccluded else 0.0)
 
     def render_rgb(self, width: int = 640, height: int = 480, camera: str = "d435") -> np.ndarray:
         """Colour image from MuJoCo's renderer (EGL); the d435 camera has the D435 colour HFOV."""

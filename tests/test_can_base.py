@@ -92,7 +92,7 @@ def test_twist_is_clamped_to_the_action_space():
     assert twist_to_wheels(0.0, 5.0).right_radps == pytest.approx(0.12 / 0.033)
     fastest = twist_to_wheels(0.55, 1.5)
     assert fastest.right_radps == pytest.approx(0.67 / 0.033) == pytest.approx(MAX_WHEEL_RADPS)
-    assert MAX_WHEEL_RADPS == pytest.approx(20.303, abs=1e-3)
+    assert pytest.approx(20.303, abs=1e-3) == MAX_WHEEL_RADPS
     assert twist_to_wheels(math.nan, 0.0) == ZERO_WHEELS
     assert twist_to_wheels(0.1, math.inf) == ZERO_WHEELS
 
@@ -324,7 +324,9 @@ def test_wheel_cmd_bytes_by_hand():
 
 
 def _good_encoder_frame() -> can.Message:
-    return encode_message(ENCODER_STATUS, {"LeftTicks": 65535, "RightTicks": 1, "OverCurrent": 1, "Counter": 5})
+    return encode_message(
+        ENCODER_STATUS, {"LeftTicks": 65535, "RightTicks": 1, "OverCurrent": 1, "Counter": 5}
+    )
 
 
 def test_decoder_accepts_a_good_frame():

@@ -27,7 +27,13 @@ from drivers.can.codec import (
     decode_message,
     frame_checksum,
 )
-from drivers.sim_devices import SimClock, SimMotorController, WheelCommandFrame, decode_wheel_command, open_world
+from drivers.sim_devices import (
+    SimClock,
+    SimMotorController,
+    WheelCommandFrame,
+    decode_wheel_command,
+    open_world,
+)
 from drivers.ultrasonic.core import RangeReading, RangeReport
 from drivers.ultrasonic.driver import UltrasonicDriver, decode_range_message
 from sim.layout import Layout
@@ -38,7 +44,9 @@ SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[Heal
 
 @st.composite
 def frames(draw, ids=None) -> can.Message:
-    arbitration_id = draw(ids if ids is not None else st.one_of(st.sampled_from(OUR_IDS), st.integers(0, 0x1FFFFFFF)))
+    arbitration_id = draw(
+        ids if ids is not None else st.one_of(st.sampled_from(OUR_IDS), st.integers(0, 0x1FFFFFFF))
+    )
     data = draw(st.binary(min_size=0, max_size=64))
     dlc = draw(st.one_of(st.just(len(data)), st.integers(0, 64)))
     if draw(st.booleans()) and data:  # half the frames carry a valid checksum, so they reach the signals
@@ -64,18 +72,27 @@ def valid_checksum_frames(frame_id: int, length: int) -> st.SearchStrategy[can.M
     )
 
 
-ANY_FRAME = st.one_of(frames(), valid_checksum_frames(0x180, 8), valid_checksum_frames(0x181, 8),
-                      valid_checksum_frames(0x200, 4), valid_checksum_frames(0x100, 8))
+ANY_FRAME = st.one_of(
+    frames(),
+    valid_checksum_frames(0x180, 8),
+    valid_checksum_frames(0x181, 8),
+    valid_checksum_frames(0x200, 4),
+    valid_checksum_frames(0x100, 8),
+)
+
+
+FIND = settings(max_examples=5000, derandomize=True, database=None)
 
 
 def test_the_strategy_reaches_every_signal_check():
-    """Guards the fuzzing itself: random frames do get past the checksum into the decoders' range checks."""
-    assert isinstance(find(ANY_FRAME, lambda m: isinstance(decode_base_message(m), EncoderReport)), can.Message)
-    find(ANY_FRAME, lambda m: isinstance(decode_base_message(m), HeartbeatReport))
-    find(ANY_FRAME, lambda m: isinstance(decode_range_message(m), RangeReport))
-    find(ANY_FRAME, lambda m: isinstance(decode_wheel_command(m), WheelCommandFrame))
-    find(ANY_FRAME, lambda m: "out of range" in getattr(decode_base_message(m), "reason", ""))
-    find(ANY_FRAME, lambda m: isinstance(decode_base_message(m), BusErrorFrame))
+    """Guards the fuzzing itself: random frames do get past the checksum into the decoders' range checks
+    (`find` raises if no frame of the kind turns up)."""
+    find(ANY_FRAME, lambda m: isinstance(decode_base_message(m), EncoderReport), settings=FIND)
+    find(ANY_FRAME, lambda m: isinstance(decode_base_message(m), HeartbeatReport), settings=FIND)
+    find(ANY_FRAME, lambda m: isinstance(decode_range_message(m), RangeReport), settings=FIND)
+    find(ANY_FRAME, lambda m: isinstance(decode_wheel_command(m), WheelCommandFrame), settings=FIND)
+    find(ANY_FRAME, lambda m: "out of range" in getattr(decode_base_message(m), "reason", ""), settings=FIND)
+    find(ANY_FRAME, lambda m: isinstance(decode_base_message(m), BusErrorFrame), settings=FIND)
 
 
 @SETTINGS
@@ -92,7 +109,9 @@ def test_generic_decoder_never_raises(msg):
 @given(ANY_FRAME)
 def test_base_decoder_never_raises(msg):
     result = decode_base_message(msg)
-    assert result is None or isinstance(result, EncoderReport | HeartbeatReport | BusErrorFrame | RejectedFrame)
+    assert result is None or isinstance(
+        result, EncoderReport | HeartbeatReport | BusErrorFrame | RejectedFrame
+    )
     if isinstance(result, EncoderReport):
         assert 0 <= result.left_ticks < 65536 and 0 <= result.counter < 16
 
@@ -198,8 +217,13 @@ def test_motor_controller_moves_only_on_valid_frames(messages):
 
 @SETTINGS
 @given(
-    st.lists(st.tuples(st.floats(allow_nan=True, allow_infinity=True), st.floats(allow_nan=True, allow_infinity=True)),
-             min_size=1, max_size=20)
+    st.lists(
+        st.tuples(
+            st.floats(allow_nan=True, allow_infinity=True), st.floats(allow_nan=True, allow_infinity=True)
+        ),
+        min_size=1,
+        max_size=20,
+    )
 )
 def test_core_commands_stay_finite_and_inside_the_limits(commands):
     core = BaseCore(0.0)

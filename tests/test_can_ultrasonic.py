@@ -68,7 +68,9 @@ def test_decoder_by_hand():
 
 def _range_frame(mm: int, counter: int) -> can.Message:
     payload = mm.to_bytes(2, "little") + bytes([counter])
-    return can.Message(arbitration_id=0x200, data=payload + bytes([frame_checksum(0x200, payload)]), is_extended_id=False)
+    return can.Message(
+        arbitration_id=0x200, data=payload + bytes([frame_checksum(0x200, payload)]), is_extended_id=False
+    )
 
 
 @pytest.mark.parametrize("mm", [0, 19, 4001, 65534])
@@ -81,7 +83,9 @@ def test_decoder_rejects_a_wrong_checksum_and_ignores_other_frames():
     msg = _range_frame(500, 0)
     msg.data[3] ^= 0x10
     assert isinstance(decode_range_message(msg), RejectedFrame)
-    assert decode_range_message(can.Message(arbitration_id=0x180, data=bytes(8), is_extended_id=False)) is None
+    assert (
+        decode_range_message(can.Message(arbitration_id=0x180, data=bytes(8), is_extended_id=False)) is None
+    )
     error = decode_range_message(can.Message(arbitration_id=0x080, is_error_frame=True, data=bytes(8)))
     assert isinstance(error, BusErrorFrame)
 

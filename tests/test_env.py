@@ -92,3 +92,19 @@ def test_curriculum_obstacle_count():
     assert env.world.obstacle_xy.shape == (3, 2)
     env.reset(seed=0, options={"obstacle_count": 12})
     assert env.world.obstacle_xy.shape == (12, 2)
+
+
+def test_prism_and_mujoco_backends_agree_in_the_env():
+    env = CrowdNavEnv(scenario="dynamic12")
+    camera = env.camera.noiseless()
+    rng = np.random.default_rng(5)
+    for seed in range(4):
+        env.reset(seed=seed)
+        for _ in range(5):
+            env.step(rng.uniform([0, -1.5], [0.55, 1.5]).astype(np.float32))
+        d_prism, l_prism, v_prism = env.world.depth_frame(camera, "prism")
+        d_mj, l_mj, v_mj = env.world.depth_frame(camera, "mujoco")
+        off_cone = (l_mj != 4) & (l_prism != 4)
+        np.testing.assert_allclose(d_prism[off_cone], d_mj[off_cone], atol=1e-5)
+        assert np.mean(l_prism == l_mj) > 0.998
+        assert abs(v_prism - v_mj) < 0.2

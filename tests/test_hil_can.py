@@ -63,8 +63,10 @@ class Bench:
         self.last_command_at: float | None = None
         self.driver_alive = True
 
-    def run(self, seconds: float, policy: Policy | None = None, until: Callable[[], bool] | None = None) -> None:
-        """Tick for `seconds`; `policy(odometry, now)` is asked for a command every 100 ms (None: send none)."""
+    def run(
+        self, seconds: float, policy: Policy | None = None, until: Callable[[], bool] | None = None
+    ) -> None:
+        """Tick for `seconds`; `policy(odometry, now)` gives a command every 100 ms (None: send none)."""
         end = self.k + round(seconds / TICK_S)
         while self.k < end:
             self.clock.now = self.k * TICK_S
@@ -187,7 +189,12 @@ def test_odometry_tracks_truth_along_the_way(bench_factory):
     for t, x, y, yaw in bench.motor.truth_log:
         odom = by_stamp.get(round(t + TICK_S, 3))
         if odom is not None:
-            errors.append((math.hypot(odom.x - (x - x0), odom.y - (y - y0)), abs(math.remainder(odom.yaw - (yaw - yaw0), 2 * math.pi))))
+            errors.append(
+                (
+                    math.hypot(odom.x - (x - x0), odom.y - (y - y0)),
+                    abs(math.remainder(odom.yaw - (yaw - yaw0), 2 * math.pi)),
+                )
+            )
     assert len(errors) > 50
     worst_position, worst_yaw = np.max(errors, axis=0)
     assert worst_position < 0.002 and math.degrees(worst_yaw) < 0.2
@@ -245,7 +252,9 @@ def test_error_frame_faults_and_stops_until_cleared(bench_factory, error_class, 
     assert bench.base.clear_faults()
     bench.run(0.5, cruise(0.3))
     assert bench.base.status().state is BaseState.OK
-    assert bench.motor.wheel_target[0] == pytest.approx(CRUISE_WHEEL_RADPS, abs=1e-3), "fresh commands move it after the clear"
+    assert bench.motor.wheel_target[0] == pytest.approx(CRUISE_WHEEL_RADPS, abs=1e-3), (
+        "fresh commands move it after the clear"
+    )
 
 
 def test_bus_off_faults_and_the_controller_stops_on_its_own(bench_factory):
@@ -257,7 +266,9 @@ def test_bus_off_faults_and_the_controller_stops_on_its_own(bench_factory):
     faults = {f for _, f in bench.faults}
     assert {Fault.BUS_OFF, Fault.BUS_IO} <= faults, faults
     stopped = bench.zero_since(went_off)
-    assert stopped is not None and stopped - went_off <= 0.1 + 0.02 + 1e-9, "the controller's own 100 ms deadman"
+    assert stopped is not None and stopped - went_off <= 0.1 + 0.02 + 1e-9, (
+        "the controller's own 100 ms deadman"
+    )
     assert bench.speed() < 1e-3
     bench.base.clear_faults()
     bench.run(0.3, cruise(0.3))
@@ -326,7 +337,7 @@ def test_ranger_silence_is_stale_and_drops_are_counted(bench_factory):
 # -- real time --------------------------------------------------------------------------------------------
 def test_real_time_loops_drive_and_stop():
     """The `run` loops on threads with the monotonic clock, as the hil profile runs them. Scheduling on a
-    loaded machine adds jitter, so the deadman bound here has 150 ms of slack; lockstep tests above are exact."""
+    loaded machine adds jitter, so the deadman bound here has 150 ms of slack; lockstep tests are exact."""
     channel = f"test-hil-can-rt-{uuid.uuid4().hex}"
     world = open_world()
     rig = HilRig(channel, world, time.monotonic)

@@ -26,7 +26,7 @@ MAX_RANGE = 8.0
 TRAIN = CameraRays.pinhole(**TRAIN_RAYS)
 
 
-def assert_matches_reference(scene, reference, cam, yaw, rays=TRAIN, max_range=MAX_RANGE, cone_slack=None):
+def assert_matches_reference(scene, reference, cam, yaw, rays=TRAIN, max_range=MAX_RANGE):
     """Depth within 1e-6 m and equal labels off the cone; on it 2 mm and a few silhouette pixels."""
     frame = render_depth(scene, cam, yaw, rays, max_range, with_index=True)
     ref_depth, ref_label = reference.render(cam, yaw, rays, max_range)
@@ -42,13 +42,15 @@ def assert_matches_reference(scene, reference, cam, yaw, rays=TRAIN, max_range=M
     both_cone = (frame.label == cone) & (ref_label == cone)
     np.testing.assert_allclose(frame.depth[both_cone], ref_depth[both_cone], rtol=0, atol=2e-3)
     silhouette = np.count_nonzero((frame.label == cone) != (ref_label == cone))
-    slack = cone_slack if cone_slack is not None else max(3, 0.05 * np.count_nonzero(ref_label == cone))
+    slack = max(3, 0.05 * np.count_nonzero(ref_label == cone))
     assert silhouette <= slack, f"{silhouette} cone pixels disagree"
     # The optional cylinder index marks exactly the cylinder pixels, and the right cylinders.
     index = frame.cylinder_index
     is_cyl = index >= 0
     if len(scene.cyl_label):
         np.testing.assert_array_equal(scene.cyl_label[index[is_cyl]], frame.label[is_cyl])
+        if not set(scene.cyl_label) & set(scene.box_label):
+            np.testing.assert_array_equal(is_cyl, np.isin(frame.label, scene.cyl_label))
     assert frame.target_pixels_visible == np.count_nonzero(frame.label == cone)
     assert frame.target_pixels_visible <= frame.target_pixels_unoccluded
     return frame, ref_depth, ref_label
@@ -278,3 +280,28 @@ def test_cone_seen_from_above_its_apex():
     for cam, yaw in poses:
         frame, _, ref_label = assert_matches_reference(scene, reference, np.array(cam), yaw, rays)
         assert np.count_nonzero(ref_label == TARGET) > 20
+
+
+def test_caps_seen_from_above_take_the_sorted_path_unless_footprints_overlap(monkeypatch):
+    import sim.prism_depth as prism_depth
+
+    calls = []
+    general = prism_depth._paint_general
+    monkeypatch.setattr(prism_depth, "_paint_general", lambda *a: calls.append(1) or general(*a))
+    disjoint = PrismScene(
+        cyl_xy=[(1.0, 0.2), (2.0, -0.3), (1.5, 0.0)], cyl_radius=[0.1, 0.3, 0.05], cyl_height=[0.1, 0.3, 1.7],
+        cyl_label=[OBSTACLE, OBSTACLE, PEDESTRIAN], box_min=[(2.8, -1.0)], box_max=[(2.9, 1.0)],
+        box_height=[0.2], box_label=[WALL],
+    )  # fmt: skip
+    cam = np.array((0.0, 0.0, 0.45))
+    for yaw in (0.0, 0.2, -0.25):
+        frame, _, _ = assert_matches_reference(disjoint, MujocoReference(disjoint), cam, yaw)
+        assert FLOOR in frame.label[:, TRAIN.width // 2] and WALL in frame.label
+    assert not calls
+    # A low cylinder half inside a taller low box: its cap can lie behind the box's side along a ray.
+    overlapping = PrismScene(
+        cyl_xy=[(1.0, 0.0)], cyl_radius=[0.2], cyl_height=[0.1], cyl_label=[OBSTACLE],
+        box_min=[(1.1, -0.5)], box_max=[(1.4, 0.5)], box_height=[0.3], box_label=[WALL],
+    )  # fmt: skip
+    assert_matches_reference(overlapping, MujocoReference(overlapping), cam, 0.0)
+    assert calls

@@ -139,7 +139,7 @@ def test_bad_profiles_are_refused(tmp_path: Path, text: str, needle: str) -> Non
 def test_node_registry() -> None:
     assert resolve_node("idle")[0] == "idle"
     assert resolve_node("robot.runtime:IdleNode")[0] == "idle"
-    with pytest.raises(KeyError, match="unknown node"):
+    with pytest.raises(LookupError, match="unknown node"):
         resolve_node("nope")
     with pytest.raises(TypeError):
         resolve_node("robot.runtime:RateSchedule")
@@ -331,7 +331,7 @@ class CountingNode(Node):
         self.calls.append("step")
         if self.fail:
             raise RuntimeError("broken step")
-        if self.calls.count("step") == 5:
+        if self.calls.count("step") == int(self.options.get("stop_after", 5)):
             ctx.request_stop()
 
     def teardown(self, ctx: NodeContext) -> None:
@@ -339,18 +339,18 @@ class CountingNode(Node):
 
 
 def in_process_profile(router: str) -> Profile:
-    return load_profile("sim").with_router(router)
+    sim = load_profile("sim")
+    return msgspec.structs.replace(sim, rates=msgspec.structs.replace(sim.rates, heartbeat_hz=100.0)).with_router(router)
 
 
 def test_run_node_in_process_stops_on_request(router: str, watcher: zenoh.Session) -> None:
     beats: list[Heartbeat] = []
     subscriber = subscribe(watcher, HEARTBEAT, "sim", beats.append, node="counting")
-    time.sleep(0.1)
-    node = CountingNode()
+    node = CountingNode({"stop_after": 30})
     assert run_node(node, in_process_profile(router), rate_hz=100.0, notifier=SystemdNotifier({})) == 0
-    assert node.calls == ["setup", *["step"] * 5, "teardown"]
-    assert wait_until(lambda: len(beats) >= 1, 2.0)
-    assert beats[0].loop_seq == 1 and beats[0].node == "counting"
+    assert node.calls == ["setup", *["step"] * 30, "teardown"]
+    assert wait_until(lambda: bool(beats) and beats[-1].loop_seq == 30, 2.0), [beat.loop_seq for beat in beats]
+    assert all(beat.node == "counting" and beat.period_s == pytest.approx(0.01) for beat in beats)
     subscriber.undeclare()
 
 

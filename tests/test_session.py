@@ -117,7 +117,7 @@ def test_d435_sized_colour_and_depth_pub_sub(clients: tuple[zenoh.Session, zenoh
     rng = np.random.default_rng(3)
     colours = [rng.integers(0, 256, (480, 848, 3), dtype=np.uint8) for _ in range(3)]
     depths = [rng.integers(0, 10_000, (480, 848), dtype=np.uint16) for _ in range(3)]
-    time.sleep(0.2)  # subscriptions propagate through the router
+    assert color_pub.wait_for_subscribers() and depth_pub.wait_for_subscribers()
     for colour, depth in zip(colours, depths, strict=True):
         color_pub.put(Image.from_array(colour, "rgb8", frame_id="camera_color_optical"))
         depth_pub.put(Image.from_array(depth, "z16", frame_id="camera_depth_optical"))
@@ -167,7 +167,7 @@ def test_subscriber_survives_garbage_and_callback_errors(clients: tuple[zenoh.Se
     subscriber = subscribe(subscriber_session, CMD_POLICY, ROBOT, on_command)
     key = CMD_POLICY.key(ROBOT)
     publisher = TypedPublisher(publisher_session, CMD_POLICY, ROBOT)
-    time.sleep(0.2)
+    assert publisher.wait_for_subscribers()
     publisher_session.put(key, b"\xc1 not msgpack")
     publisher_session.put(key, json.dumps({"v_mps": 0.2, "w_radps": 0.0}).encode())  # JSON is not the format
     publisher.put(VelocityCommand(v_mps=0.1, w_radps=0.0))

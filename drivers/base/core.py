@@ -266,7 +266,6 @@ class BaseCore:
         self._wheels = ZERO_WHEELS
         self._command_stamp: float | None = None
         self._bus = BusCondition.ACTIVE
-        self._started = now
         self._last_encoder: float = now
         self._last_heartbeat: float = now
         self._last_encoder_counter: int | None = None
@@ -327,7 +326,7 @@ class BaseCore:
         self._raise(Fault.BUS_IO, detail, now)
 
     def on_rejected(self, name: str, reason: str) -> None:
-        """A frame with our id that failed a check: counted, never acted on (and it is not a liveness sign)."""
+        """A frame with our id that failed a check: counted, never acted on, and no sign of liveness."""
         key = f"{name}: {reason}"
         self.counters.rejected[key] = self.counters.rejected.get(key, 0) + 1
 
@@ -350,9 +349,13 @@ class BaseCore:
         """Check the timeouts and return the wheel command to send now."""
         cfg = self.config
         if now - self._last_encoder > cfg.controller_timeout_s:
-            self._raise(Fault.CONTROLLER_SILENT, f"no ENCODER_STATUS for {now - self._last_encoder:.3f} s", now)
+            self._raise(
+                Fault.CONTROLLER_SILENT, f"no ENCODER_STATUS for {now - self._last_encoder:.3f} s", now
+            )
         if now - self._last_heartbeat > cfg.heartbeat_timeout_s:
-            self._raise(Fault.CONTROLLER_SILENT, f"no MC_HEARTBEAT for {now - self._last_heartbeat:.3f} s", now)
+            self._raise(
+                Fault.CONTROLLER_SILENT, f"no MC_HEARTBEAT for {now - self._last_heartbeat:.3f} s", now
+            )
         if self._state is BaseState.CLEARING and now > self._clear_deadline:
             left = ",".join(sorted(self._controller_flags)) or "no flag-free ENCODER_STATUS"
             self._raise(Fault.CLEAR_FAILED, left, now)

@@ -49,7 +49,7 @@ _SCHEDULE_EPS_S = 1e-6
 
 
 def decode_base_message(msg: can.Message) -> BaseReport:
-    """A received frame as the base driver sees it: a report, an error frame, a rejection, or None (not ours)."""
+    """A received frame as the base driver sees it: report, error frame, rejection, or None (not ours)."""
     result = decode_message(msg, (ENCODER_STATUS, MC_HEARTBEAT))
     if not isinstance(result, DecodedFrame):
         return result

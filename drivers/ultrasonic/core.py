@@ -68,7 +68,6 @@ class RangeCore:
     def __init__(self, now: float, period_s: float = PERIOD_S, stale_periods: int = STALE_PERIODS):
         self.stale_after_s = period_s * stale_periods
         self.counters = RangeCounters()
-        self._started = now
         self._last: RangeReport | None = None
         self._stamp: float | None = None
 

@@ -1,0 +1,1 @@
+"""The differential-drive base on CAN: pure core (`core`) and python-can shell (`driver`)."""

@@ -1,0 +1,1 @@
+"""CAN bus definitions shared by the drivers and the simulated devices: the DBC and its codec."""
