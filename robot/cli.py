@@ -216,6 +216,47 @@ def export(
     console.print(f"wrote {path}; onnxruntime vs torch max |difference| = {diff:.2e}")
 
 
+@app.command()
+def node(
+    name: Annotated[str, typer.Argument(help="Node name (safety, base, ultrasonic, realsense, sim_world, policy, ...).")],
+    profile: Annotated[str, typer.Option(help="sim, real, hil, or a profile TOML file.")] = "sim",
+    router: Annotated[str | None, typer.Option(help="Router endpoint, e.g. tcp/127.0.0.1:7447.")] = None,
+    rate: Annotated[float | None, typer.Option(help="Loop rate in Hz (default: the profile's).")] = None,
+) -> None:
+    """Run one node of the stack in this process (what each systemd unit starts)."""
+    from robot.runtime import ProfileError, run_named_node
+
+    try:
+        code = run_named_node(name, profile, router=router, rate_hz=rate)
+    except (ProfileError, LookupError, ImportError) as exc:
+        _fail(str(exc))
+    raise typer.Exit(code)
+
+
+@app.command()
+def router(
+    listen: Annotated[str, typer.Option(help="Loopback endpoint to listen on.")] = "tcp/127.0.0.1:7447",
+) -> None:
+    """Run a zenoh router (the robot-local hub every node connects to as a client)."""
+    from robot.session import serve_router
+
+    serve_router(listen)
+
+
+@bench_app.command("transport")
+def bench_transport_cmd(
+    seconds: Annotated[float, typer.Option(help="Seconds per run.")] = 5.0,
+    json_path: Annotated[Path | None, typer.Option("--json")] = None,
+) -> None:
+    """Colour + depth 848x480 at 30 Hz through zenoh between processes: rate and latency p50/p99."""
+    from robot.bench_transport import bench_camera_transport
+
+    result = bench_camera_transport(seconds=seconds)
+    console.print(result)
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=2, default=str))
+
+
 @bench_app.command("sim")
 def bench_sim(
     scenario: Annotated[str, typer.Option()] = "dynamic12",

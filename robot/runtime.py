@@ -335,6 +335,13 @@ class IdleNode(Node):
 
 NODE_FACTORIES: dict[str, str] = {
     "idle": "robot.runtime:IdleNode",
+    "safety": "safety.node:SafetyNode",
+    "base": "drivers.base.node:BaseNode",
+    "ultrasonic": "drivers.ultrasonic.node:UltrasonicNode",
+    "realsense": "drivers.realsense.node:RealSenseNode",
+    "sim_world": "sim.world_node:SimWorldNode",
+    "policy": "policy.service:PolicyServiceNode",
+    "dashboard": "robot.dashboard:DashboardNode",
 }
 """Node name -> 'module:attribute' of its `Node` subclass (imported only when that node runs)."""
 
