@@ -115,6 +115,7 @@ ESTOP = Topic("estop", EStop, SAFETY, "emergency stop request")
 EPISODE = Topic("episode", Episode, STATUS, "simulation episode start/end and outcome")
 HEARTBEAT = Topic("heartbeat/{node}", Heartbeat, STATUS, "per-node heartbeat from inside its main loop")
 DEBUG_POLICY = Topic("debug/policy", PolicyDebug, STATUS, "policy internals for the dashboard")
+DEBUG_SAFETY = Topic("debug/safety", PolicyDebug, STATUS, "supervisor internals: input rejections, holds, margins")
 BASE_FAULT = Topic("base/fault", BaseFault, SAFETY, "faults reported by the base driver")
 
 TOPICS: tuple[Topic, ...] = (
@@ -131,6 +132,7 @@ TOPICS: tuple[Topic, ...] = (
     EPISODE,
     HEARTBEAT,
     DEBUG_POLICY,
+    DEBUG_SAFETY,
     BASE_FAULT,
 )
 BY_SUFFIX: dict[str, Topic] = {topic.suffix: topic for topic in TOPICS}

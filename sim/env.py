@@ -15,7 +15,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from robot.platform import CONTROL_PERIOD_S, FOOTPRINT_RADIUS_M, V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
+from robot.platform import (
+    CONTROL_PERIOD_S,
+    FOOTPRINT_RADIUS_M,
+    V_MAX_MPS,
+    V_MIN_MPS,
+    W_MAX_RADPS,
+    WHEEL_RADIUS_M,
+    WHEEL_SEPARATION_M,
+)
 from safety.rules import DEFAULT_LIMITS, EpisodeLimits, Outcome, episode_outcome
 from sim.d435 import D435Config, apply_depth_model
 from sim.detection_emulation import (
@@ -134,6 +142,7 @@ class CrowdNavEnv(gym.Env):
             self.set_obstacle_count(int(options["obstacle_count"]))
         layout = sample_layout(self.scenario, self.np_random, obstacle_count=self.obstacle_count)
         self.world.reset(layout)
+        self._odometry = self.world.robot_pose
         self._motion = ObstacleMotion(self.scenario, layout, self.np_random)
         self._target_history[:] = 0.0
         self._action_history[:] = 0.0
@@ -160,6 +169,7 @@ class CrowdNavEnv(gym.Env):
         previous = self._gaps
         before_xy = self.world.robot_pose[:2]
         self.world.step(act, self._motion.step(CONTROL_PERIOD_S))
+        self._integrate_odometry()
         gaps = self.world.gaps()
         self._gaps = gaps
         outcome = episode_outcome(gaps.target, gaps.obstacle, gaps.wall, self.world.time_s, self.limits)
@@ -254,6 +264,17 @@ class CrowdNavEnv(gym.Env):
             "history_mask": self._mask.copy(),
         }
 
+    def _integrate_odometry(self) -> None:
+        """Dead reckoning from the noisy wheel speeds, as the base driver does on the robot."""
+        left, right = self.world.wheel_speeds(self.np_random)
+        v = (left + right) * WHEEL_RADIUS_M / 2.0
+        w = (right - left) * WHEEL_RADIUS_M / WHEEL_SEPARATION_M
+        x, y, yaw = self._odometry
+        mid = yaw + 0.5 * w * CONTROL_PERIOD_S
+        self._odometry = np.array(
+            [x + v * CONTROL_PERIOD_S * math.cos(mid), y + v * CONTROL_PERIOD_S * math.sin(mid), yaw + w * CONTROL_PERIOD_S]
+        )
+
     def _update_stats(self, before_xy, clearance, detection, act, gaps) -> None:
         s = self._stats
         s.path_length_m += float(np.hypot(*(self.world.robot_pose[:2] - before_xy)))
@@ -276,6 +297,7 @@ class CrowdNavEnv(gym.Env):
             "target_in_view": detection.in_view,
             "target_visible_fraction": detection.visible_fraction,
             "robot_pose": pose,
+            "odometry_pose": self._odometry.copy(),
             "target_xy": self.world.target_xy.copy(),
             "target_distance_m": gaps.target + TARGET_BASE_RADIUS_M + FOOTPRINT_RADIUS_M,
         }

@@ -128,3 +128,15 @@ def test_odometry_wheel_speeds_match_kinematics():
     r, b = 0.033, 0.160
     assert (left + right) * r / 2 == pytest.approx(0.3, abs=0.01)
     assert (right - left) * r / b == pytest.approx(0.5, abs=0.01)
+
+
+def test_env_odometry_drifts_but_tracks_ground_truth():
+    env = CrowdNavEnv(scenario=Scenario(name="open", robot_start=(-2.0, 0.0, 0.0), target=(2.3, 2.3)))
+    env.reset(seed=0)
+    for _ in range(30):
+        _obs, _r, terminated, truncated, info = env.step(np.array([0.4, 0.3], np.float32))
+        if terminated or truncated:
+            break
+    error = np.hypot(*(info["odometry_pose"][:2] - info["robot_pose"][:2]))
+    travelled = 0.4 * 30 * 0.1
+    assert 0.0 < error < 0.05 * travelled, "2 % wheel noise: well under 5 % of the distance"

@@ -1,0 +1,87 @@
+"""The trainer: resume restores everything; the ablations train and evaluate through the same harness."""
+
+import dataclasses
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from policy.evaluation import evaluate
+from policy.trainer import TrainConfig, Trainer, load_train_config, plot_learning_curve
+
+
+def _config(**overrides) -> TrainConfig:
+    base = {"scenario": "easy_ahead", "total_steps": 260, "learning_starts": 120, "updates_per_step": 0.5,
+            "batch_size": 32, "eval_every_episodes": 2, "eval_episodes": 1, "checkpoint_every_steps": 10_000,
+            "buffer_capacity": 5_000, "num_threads": 1}
+    base.update(overrides)
+    return TrainConfig(**base)
+
+
+def _flat(state) -> dict:
+    out = {}
+    for name, value in state.items():
+        if isinstance(value, dict):
+            for k, v in _flat(value).items():
+                out[f"{name}.{k}"] = v
+        else:
+            out[name] = value
+    return out
+
+
+def _same(a, b) -> bool:
+    if torch.is_tensor(a):
+        return torch.equal(a, b)
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)
+    return a == b
+
+
+def test_resume_restores_networks_optimisers_rng_and_counters(tmp_path):
+    trainer = Trainer(_config(), tmp_path)
+    trainer.run(progress=False)
+    saved_agent = _flat(trainer.agent.state_dict())
+    saved_state = pickle.dumps(trainer.state)
+    resumed = Trainer(_config(total_steps=300), tmp_path, resume=True)
+    for key, value in _flat(resumed.agent.state_dict()).items():
+        assert _same(value, saved_agent[key]), key
+    assert pickle.dumps(resumed.state) == saved_state
+    assert len(resumed.buffer) == len(trainer.buffer)
+    assert resumed.rng.bit_generator.state == trainer.rng.bit_generator.state
+    result = resumed.run(progress=False)
+    assert result["env_steps"] == 300 and result["updates"] > trainer.state.updates
+    assert (tmp_path / "learning_curve.png").stat().st_size > 5_000
+    assert plot_learning_curve(tmp_path, tmp_path / "again.png") is not None
+
+
+def test_resume_refuses_another_algorithm(tmp_path):
+    Trainer(_config(total_steps=130), tmp_path).run(progress=False)
+    with pytest.raises(ValueError, match="algo is 'san-td3'"):
+        Trainer(_config(algo="td3"), tmp_path, resume=True)
+
+
+@pytest.mark.parametrize("algo", ["td3", "dqn-san"])
+def test_ablations_train_and_evaluate(tmp_path, algo):
+    trainer = Trainer(_config(algo=algo), tmp_path)
+    result = trainer.run(progress=False)
+    assert result["updates"] > 0
+    results = evaluate("easy_ahead", str(tmp_path / "policy.pt"), 2, seed=5, workers=1)
+    assert len(results) == 2 and all(r.outcome for r in results)
+
+
+def test_hours_budget_stops_cleanly(tmp_path):
+    result = Trainer(_config(total_steps=10**9, hours=5 / 3600), tmp_path).run(progress=False)
+    assert result["stopped_by"] == "hours"
+    assert (tmp_path / "checkpoint.pt").is_file()
+
+
+def test_config_file_unknown_key_is_refused(tmp_path):
+    path = tmp_path / "train.toml"
+    path.write_text("scenario = 'static4'\nlearnig_rate = 3\n")
+    with pytest.raises(ValueError, match="unknown key 'learnig_rate'"):
+        load_train_config(path)
+    path.write_text("scenario = 'static4'\nalgo = 'ppo'\n")
+    with pytest.raises(ValueError, match="algo 'ppo'"):
+        load_train_config(path)
+    assert dataclasses.asdict(load_train_config(None, seed=4))["seed"] == 4
