@@ -133,12 +133,12 @@ def load_agent(path: str | Path, expect_network: NetworkConfig | None = None):
     return algo, agent
 
 
-class PolicyController:
-    """A learned policy behind the evaluation harness's Controller interface (deterministic actions)."""
+class AgentController:
+    """A learned agent behind the evaluation harness's Controller interface (deterministic actions)."""
 
-    def __init__(self, path: str | Path) -> None:
-        self.name = str(path)
-        self.algo, self.agent = load_agent(path)
+    def __init__(self, agent, name: str = "agent") -> None:
+        self.agent = agent
+        self.name = name
 
     def reset(self) -> None:
         """The policy is a function of the observation (its history included): nothing to reset."""
@@ -147,5 +147,7 @@ class PolicyController:
         return self.agent.act(obs)
 
 
-def load_controller(path: str | Path) -> PolicyController:
-    return PolicyController(path)
+def load_controller(path: str | Path) -> AgentController:
+    """The checkpoint at `path` as a Controller."""
+    _algo, agent = load_agent(path)
+    return AgentController(agent, name=str(path))

@@ -164,24 +164,13 @@ class Distiller:
         return float(np.mean(losses))
 
     def evaluate(self) -> float:
+        from policy.checkpoint import AgentController
         from policy.evaluation import run_episode
         from sim.env import CrowdNavEnv
 
         env = self.envs.get(self.config.eval_scenario) or CrowdNavEnv(scenario=self.config.eval_scenario)
-
-        class Student:
-            name = "student"
-
-            def __init__(self, agent):
-                self.agent = agent
-
-            def reset(self):
-                pass
-
-            def act(self, obs):
-                return self.agent.act(obs)
-
-        outcomes = [run_episode(env, Student(self.agent), i, 20_000 + i).outcome for i in range(self.config.eval_episodes)]
+        student = AgentController(self.agent, "student")
+        outcomes = [run_episode(env, student, i, 20_000 + i).outcome for i in range(self.config.eval_episodes)]
         return float(np.mean([o == "success" for o in outcomes]))
 
     def run(self) -> dict[str, Any]:

@@ -222,21 +222,10 @@ class Trainer:
 
     def _evaluate(self) -> float:
         """Deterministic episodes on fixed seeds (10_000 + i) at the scenario's full obstacle count."""
+        from policy.checkpoint import AgentController
         from policy.evaluation import run_episode
 
-        class Greedy:
-            name = "greedy"
-
-            def __init__(self, agent):
-                self.agent = agent
-
-            def reset(self):
-                pass
-
-            def act(self, obs):
-                return self.agent.act(obs)
-
-        outcomes = [run_episode(self.eval_env, Greedy(self.agent), i, 10_000 + i).outcome
+        outcomes = [run_episode(self.eval_env, AgentController(self.agent), i, 10_000 + i).outcome
                     for i in range(self.config.eval_episodes)]
         success = float(np.mean([o == "success" for o in outcomes]))
         self._log("eval", {"episode": self.state.episodes, "env_steps": self.state.env_steps,

@@ -131,6 +131,48 @@ def eval_cmd(
         console.print(f"wrote {plot}")
 
 
+PAPER_SCENARIOS = ["static4", "dynamic4", "dynamic8", "dynamic12", "crossing4", "crossing8", "crossing12",
+                   "room_static", "room_crossing", "room_toward"]
+
+
+@app.command("eval-all")
+def eval_all(
+    policy: Annotated[str, typer.Option(help="'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
+    episodes: Annotated[int, typer.Option(min=1)] = 200,
+    seed: Annotated[int, typer.Option()] = 0,
+    out: Annotated[Path | None, typer.Option(help="Folder for one JSON per scenario and table.md.")] = None,
+    workers: Annotated[int, typer.Option(min=1)] = 2,
+    scenario: Annotated[list[str] | None, typer.Option(help="Scenarios (default: the paper's ten).")] = None,
+) -> None:
+    """Evaluate one controller on every paper scenario and print a markdown table (the README's tables)."""
+    from tqdm import tqdm
+
+    from policy.evaluation import evaluate, summarise, write_json
+
+    names = scenario or PAPER_SCENARIOS
+    rows = ["| scenario | success [95% CI] | collision (obstacle / wall) | timeout | mean time (s) | SPL | episodes |",
+            "|---|---|---|---|---|---|---|"]
+    for name in names:
+        _scenario_or_exit(name)
+        with tqdm(total=episodes, desc=f"eval {name}", unit="ep", file=sys.stderr) as bar:
+            results = evaluate(name, policy, episodes, seed=seed, workers=workers, progress=bar.update)
+        summary = summarise(results, name, policy, seed)
+        if out:
+            write_json(summary, out / f"{name}.json")
+        lo, hi = summary["success_ci95"]
+        mean_time = summary["mean_time_s"]
+        rows.append(
+            f"| {name} | {summary['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] | {summary['collision_rate']:.3f} "
+            f"({summary['collision_obstacle_rate']:.3f} / {summary['collision_wall_rate']:.3f}) | "
+            f"{summary['timeout_rate']:.3f} | {'-' if mean_time is None else f'{mean_time:.1f}'} | "
+            f"{summary['spl']:.3f} | {summary['episodes']} |"
+        )
+    table = "\n".join(rows)
+    console.print(table, highlight=False, soft_wrap=True)
+    if out:
+        (out / "table.md").write_text(f"policy: {policy}, seed {seed}\n\n{table}\n")
+
+
 @app.command("render-scenarios")
 def render_scenarios(
     out: Annotated[Path, typer.Option(help="Output folder for the PNGs.")] = Path("docs/scenarios"),

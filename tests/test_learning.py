@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from policy.checkpoint import AgentController
 from policy.evaluation import run_episode
 from policy.trainer import TrainConfig, Trainer, make_agent
 from sim.env import CrowdNavEnv
@@ -11,22 +12,9 @@ from sim.env import CrowdNavEnv
 SEEDS = range(50_000, 50_030)
 
 
-class Greedy:
-    name = "greedy"
-
-    def __init__(self, agent):
-        self.agent = agent
-
-    def reset(self):
-        pass
-
-    def act(self, obs):
-        return self.agent.act(obs)
-
-
 def success_rate(agent) -> float:
     env = CrowdNavEnv(scenario="easy_ahead")
-    outcomes = [run_episode(env, Greedy(agent), i, seed).outcome for i, seed in enumerate(SEEDS)]
+    outcomes = [run_episode(env, AgentController(agent), i, seed).outcome for i, seed in enumerate(SEEDS)]
     return float(np.mean([o == "success" for o in outcomes]))
 
 
