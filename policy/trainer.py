@@ -29,6 +29,7 @@ import torch
 from policy.checkpoint import atomic_torch_save, build_agent, save_policy, versions
 from policy.networks import NetworkConfig
 from policy.replay_buffer import ReplayBuffer
+from safety.rules import DEFAULT_LIMITS, EpisodeLimits
 
 ALGOS = ("san-td3", "td3", "dqn-san")
 
@@ -66,6 +67,8 @@ class TrainConfig:
     save_buffer: bool = True
     num_threads: int = 2
     cnn: str = "default"
+    episode_timeout_s: float | None = None
+    """Shorter episodes for quick experiments; None keeps the paper's 30 s (evaluation always uses 30 s)."""
 
 
 def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
@@ -112,7 +115,8 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(config.num_threads)
-        self.env = CrowdNavEnv(scenario=config.scenario)
+        limits = EpisodeLimits(timeout_s=config.episode_timeout_s) if config.episode_timeout_s else DEFAULT_LIMITS
+        self.env = CrowdNavEnv(scenario=config.scenario, limits=limits)
         self.eval_env = CrowdNavEnv(scenario=config.scenario)
         self.agent = make_agent(config, self.env.spec_obs)
         self.buffer = ReplayBuffer(

@@ -517,6 +517,45 @@ class PolicyDebug(Message, kw_only=True):
 
     values: dict[str, float] = msgspec.field(default_factory=dict)
     text: str = ""
+    attention: tuple[float, ...] = ()
+    """The SAN's attention over its history rows, oldest first (policy service; empty without a SAN)."""
+
+
+class SimTruth(Message, kw_only=True):
+    """The simulator's ground truth after each world step: for dashboards and evaluation, never a robot input."""
+
+    episode: int
+    elapsed_s: float
+    robot_pose: tuple[float, float, float]
+    """(x, y, yaw) of the base centre in the world frame."""
+    robot_twist: tuple[float, float]
+    """True (v forward, w) of the base."""
+    target_xy: tuple[float, float]
+    obstacle_xy: tuple[tuple[float, float], ...] = ()
+    obstacle_radius_m: float = 0.0
+    target_gap_m: float
+    obstacle_gap_m: float | None = None
+    """None when there are no obstacles."""
+    wall_gap_m: float
+    outcome: str | None = None
+    """Set once the episode has ended (the world then holds still until the next start)."""
+    commands_accepted: int = 0
+    commands_rejected: int = 0
+    """cmd/safe payloads that failed to decode: ignored, so the world's deadman stops the robot."""
+    slipped_steps: int = 0
+    """World steps dropped because the machine fell behind real time (the world's clock then lags the host's)."""
+
+    LIMITS: ClassVar[dict[str, tuple[float, float]]] = {
+        "episode": (0, _MAX_U63),
+        "elapsed_s": (0.0, 1e7),
+        "obstacle_radius_m": (0.0, 10.0),
+        "commands_accepted": (0, _MAX_U63),
+        "commands_rejected": (0, _MAX_U63),
+        "slipped_steps": (0, _MAX_U63),
+    }
+
+    def _check(self) -> Problem | None:
+        return None if self.outcome is None else _one_of("outcome", self.outcome, EPISODE_OUTCOMES)
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -532,6 +571,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     Episode,
     BaseFault,
     PolicyDebug,
+    SimTruth,
 )
 
 M = TypeVar("M", bound=Message)

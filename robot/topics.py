@@ -23,6 +23,7 @@ from robot.messages import (
     PolicyDebug,
     Range,
     SafetyState,
+    SimTruth,
     Target,
     VelocityCommand,
 )
@@ -117,6 +118,8 @@ HEARTBEAT = Topic("heartbeat/{node}", Heartbeat, STATUS, "per-node heartbeat fro
 DEBUG_POLICY = Topic("debug/policy", PolicyDebug, STATUS, "policy internals for the dashboard")
 DEBUG_SAFETY = Topic("debug/safety", PolicyDebug, STATUS, "supervisor internals: input rejections, holds, margins")
 BASE_FAULT = Topic("base/fault", BaseFault, SAFETY, "faults reported by the base driver")
+EPISODE_REQUEST = Topic("episode/request", Episode, Qos(Priority.INTERACTIVE_LOW, drop=False), "asks the sim world to start or abort an episode")
+SIM_TRUTH = Topic("sim/truth", SimTruth, STATUS, "simulator ground truth per world step (dashboard, evaluation; never a robot input)")
 
 TOPICS: tuple[Topic, ...] = (
     CAMERA_COLOR,
@@ -134,6 +137,8 @@ TOPICS: tuple[Topic, ...] = (
     DEBUG_POLICY,
     DEBUG_SAFETY,
     BASE_FAULT,
+    EPISODE_REQUEST,
+    SIM_TRUTH,
 )
 BY_SUFFIX: dict[str, Topic] = {topic.suffix: topic for topic in TOPICS}
 

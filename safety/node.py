@@ -10,7 +10,8 @@ A thin shell around the pure core (`safety.supervisor.SafetySupervisor`):
   `safety/state` (state, reason, the recent transitions) on every transition and at `state_hz`.
 - Urgent inputs do not wait for the next period: an ultrasonic range inside the stop distance (at the speed
   the base may have), an e-stop, or a rejected policy command wake an extra tick on a small thread at once,
-  so the zero command leaves within the transport time rather than up to one period later (`urgent_ticks`).
+  so the zero command leaves within the transport time rather than up to one period later. The same thread
+  ticks at the instant a required input would go stale while the robot moves (`urgent_ticks`).
 
 Inputs and what they mean to the core:
 
@@ -234,6 +235,9 @@ class SafetyNode(Node):
         self._last_capture: dict[str, float] = {}
         self._urgent_range_m = -math.inf
         """Ranges at or below this wake an extra tick; -inf while nothing moves (read from zenoh threads)."""
+        self._input_at: dict[str, float] = {}
+        self._stale_deadline_s: float | None = None
+        """While the command moves the robot: when the first required input goes stale (urgent thread)."""
 
     # -- set-up --------------------------------------------------------------------------------------------
     def setup(self, ctx: NodeContext) -> None:
@@ -301,15 +305,21 @@ class SafetyNode(Node):
         self._tick(urgent=False)
 
     def _urgent_loop(self) -> None:
+        """Extra ticks: when woken by an urgent input, and when a required input goes stale while moving."""
         while not self._closing.is_set():
-            if self._wake.wait(0.1):
+            deadline = self._stale_deadline_s
+            wait = 0.1 if deadline is None else min(0.1, max(0.0, deadline - time.monotonic()))
+            woken = self._wake.wait(wait)
+            if self._closing.is_set():
+                return
+            if woken:
                 self._wake.clear()
-                if self._closing.is_set():
-                    return
-                try:
-                    self._tick(urgent=True)
-                except Exception:
-                    log.exception("safety: urgent tick failed")
+            elif deadline is None or time.monotonic() < deadline or deadline != self._stale_deadline_s:
+                continue
+            try:
+                self._tick(urgent=True)
+            except Exception:
+                log.exception("safety: urgent tick failed")
 
     def _tick(self, *, urgent: bool) -> TickResult:
         supervisor, cmd = self.supervisor, self._cmd
@@ -322,6 +332,7 @@ class SafetyNode(Node):
             self.last_result = result
             cmd.put(VelocityCommand(v_mps=result.command.v_mps, w_radps=result.command.w_radps, source="safety"))
             self._urgent_range_m = self._urgent_threshold(supervisor, result)
+            self._stale_deadline_s = self._first_stale_deadline(supervisor, result)
             if urgent:
                 self.urgent_ticks += 1
             else:
@@ -347,6 +358,18 @@ class SafetyNode(Node):
         speed = max(result.speed_bound_mps, result.command.v_mps) + self.settings.urgent_speed_margin_mps
         return supervisor.config.stop_distance_m(speed)
 
+    def _first_stale_deadline(self, supervisor: SafetySupervisor, result: TickResult) -> float | None:
+        if not self.settings.urgent_ticks or result.state is not SafetyState.RUNNING or result.command.is_zero:
+            return None
+        cfg = supervisor.config
+        deadlines = [
+            self._input_at[kind] + timeout
+            for kind, timeout in (("range", cfg.ultrasonic_timeout_s), ("camera", cfg.camera_timeout_s),
+                                  ("policy", cfg.policy_timeout_s))
+            if kind in self._input_at
+        ]
+        return min(deadlines) if deadlines else None
+
     def _publish_state(self, result: TickResult, now: float) -> None:
         assert self._state is not None
         self._last_state_s = now
@@ -361,6 +384,7 @@ class SafetyNode(Node):
 
     def _apply(self, supervisor: SafetySupervisor, at_s: float, kind: str, data: tuple[Any, ...]) -> None:
         """Feed one recorded input to the core (loop side: the core is not thread-safe)."""
+        self._input_at[kind] = at_s
         if kind == "range":
             supervisor.on_range(at_s, data[0])
         elif kind == "camera":

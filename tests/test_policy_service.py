@@ -1,0 +1,385 @@
+"""The policy service: its pure parts in this process, then a real node process fed with rendered frames.
+
+Frames are the simulator's own: `static4` after reset, rendered at the D435 colour stream's 640x480 (RGB by
+MuJoCo's renderer, depth by the prism renderer turned into z16 millimetres as the camera sends it). The
+node runs as `python -m robot.runtime policy` against a router on a random loopback port.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from policy.detection.base import Detection
+from policy.detection.cone import ConeDetector
+from policy.service import (
+    AgentRunner,
+    FrameBuffer,
+    FrameError,
+    PolicyCore,
+    ScriptedRunner,
+    load_runner,
+    parse_options,
+    target_reading,
+)
+from robot.messages import Episode, Heartbeat, Image, PolicyDebug, Target, VelocityCommand
+from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
+from robot.session import TypedPublisher, open_client, router_in_process, subscribe
+from robot.topics import CAMERA_COLOR, CAMERA_DEPTH, CMD_POLICY, DEBUG_POLICY, EPISODE, HEARTBEAT, TARGET
+from sim.d435 import D435Config
+from sim.env import CrowdNavEnv
+
+REPO = Path(__file__).resolve().parents[1]
+ROBOT = "policytest"
+SEED_CONE_AHEAD = 4
+"""static4 with this seed starts with the cone in view, about 3.6 m ahead."""
+
+
+def wait_until(condition: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return condition()
+
+
+class Frames:
+    """One rendered view: RGB, z16 depth (mm, 0 = no data) and the true camera-to-cone distance."""
+
+    def __init__(self, seed: int) -> None:
+        env = CrowdNavEnv(scenario="static4")
+        env.reset(seed=seed)
+        self.rgb = env.world.render_rgb(640, 480)
+        depth, _, _ = env.world.depth_frame(D435Config(width=640, height=480), "prism")
+        self.z16 = np.where(np.isfinite(depth), np.round(depth * 1000.0), 0.0).clip(0, 65535).astype(np.uint16)
+        cam_xyz, _ = env.world.camera_pose()
+        self.cone_distance_m = float(np.hypot(*(env.world.target_xy - cam_xyz[:2])))
+        env.close()
+
+    def images(self, stamp_ns: int) -> tuple[Image, Image]:
+        return (Image.from_array(self.rgb, "rgb8", stamp_ns=stamp_ns, frame_id="d435_color"),
+                Image.from_array(self.z16, "z16", stamp_ns=stamp_ns, frame_id="d435_color"))
+
+
+@pytest.fixture(scope="module")
+def frames() -> Frames:
+    return Frames(SEED_CONE_AHEAD)
+
+
+# --- pure parts ----------------------------------------------------------------------------------------------
+
+
+def test_core_detects_the_cone_and_reads_its_depth(frames: Frames) -> None:
+    core = PolicyCore(ScriptedRunner(), ConeDetector())
+    out = core.tick(*frames.images(1))
+    assert out.detection is not None and out.reading.visible
+    # The depth is z-depth at the cone's centre region, a little short of the distance to its axis.
+    assert out.target_depth_m == pytest.approx(frames.cone_distance_m, abs=0.15)
+    assert abs(out.reading.u) < 0.3 and 0.0 < out.reading.w < 0.2
+    assert V_MIN_MPS <= out.action[0] <= V_MAX_MPS and out.action[0] > 0.2, "cone ahead, nothing close: drive"
+    assert core.builder.steps == 1
+    for key in ("detect_ms", "observe_ms", "act_ms", "compute_ms"):
+        assert 0.0 <= out.timings_ms[key] < 1000.0
+    blind = core.tick(Image.from_array(np.zeros_like(frames.rgb), "rgb8"), frames.images(1)[1])
+    assert blind.detection is None and not blind.reading.visible and blind.target_depth_m is None
+    assert core.builder.steps == 2
+    core.reset()
+    assert core.builder.steps == 0
+    with pytest.raises(FrameError):
+        core.tick(Image.from_array(frames.z16, "z16"), frames.images(1)[1])
+    with pytest.raises(FrameError):
+        core.tick(frames.images(1)[0], Image.from_array(frames.rgb[..., 0], "mono8"))
+    with pytest.raises(FrameError):
+        core.tick(frames.images(1)[0], Image.from_array(np.zeros((4, 4), np.uint16), "z16"))
+    assert core.builder.steps == 0, "an unusable frame leaves the histories alone"
+
+
+def test_target_reading_maps_boxes_between_stream_sizes() -> None:
+    # A box in an 848x480 colour frame, same HFOV as the detector's 640x480 image.
+    wide, detector = D435Config(width=848, height=480), D435Config(width=640, height=480)
+    box_640 = (300.0, 200.0, 340.0, 280.0)
+    scale = wide.fx / detector.fx
+    box_848 = tuple((c - detector.cx) * scale + wide.cx if i % 2 == 0 else (c - detector.cy) * scale + wide.cy
+                    for i, c in enumerate(box_640))
+    depth = np.full((480, 848), 2.5, np.float32)
+    reading, depth_m = target_reading(Detection.from_box(box_848, 848, 480), (848, 480), depth)
+    expected = Detection.from_box(box_640, 640, 480)
+    assert reading.u == pytest.approx(expected.u) and reading.v == pytest.approx(expected.v)
+    assert reading.w == pytest.approx(expected.w) and reading.h == pytest.approx(expected.h)
+    assert depth_m == pytest.approx(2.5)
+    # Depth at another resolution than colour: the box is mapped into the depth frame's pixels.
+    half = np.zeros((240, 320), np.float32)
+    half[90:150, 140:180] = 1.25  # where the 640x480 box's centre region falls at 320x240
+    _, depth_m = target_reading(Detection.from_box(box_640, 640, 480), (640, 480), half)
+    assert depth_m == pytest.approx(1.25)
+    assert target_reading(None, (640, 480), half) == (target_reading(None, (640, 480), half)[0], None)
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_frame_buffer_pairs_by_stamp_and_judges_freshness() -> None:
+    clock = FakeClock()
+    buffer = FrameBuffer(keep=3, monotonic=clock)
+    pixels = np.zeros((2, 2, 3), np.uint8)
+    depth = np.zeros((2, 2), np.uint16)
+    assert buffer.newest_pair(clock.now, 0.3, 0.02) == "missing"
+    for k in range(3):
+        buffer.put_depth(Image.from_array(depth, "z16", stamp_ns=1_000_000_000 + k * 33_000_000, seq=k))
+    buffer.put_colour(Image.from_array(pixels, "rgb8", stamp_ns=1_000_000_000 + 34_000_000, seq=9))
+    colour, paired = buffer.newest_pair(clock.now, 0.3, 0.02)
+    assert colour.seq == 9 and paired.seq == 1, "the depth frame nearest the colour frame in capture time"
+    assert buffer.newest_pair(clock.now, 0.3, 0.0005) == "unpaired"
+    clock.now += 0.31
+    assert buffer.newest_pair(clock.now, 0.3, 0.02) == "stale"
+    buffer.put_colour(Image.from_array(pixels, "rgb8", stamp_ns=1_000_000_000 + 66_000_000, seq=10))
+    assert buffer.newest_pair(clock.now, 0.3, 0.02) == "stale", "fresh colour, stale depth"
+
+
+def test_options_and_policy_choice(tmp_path: Path) -> None:
+    assert parse_options({}).policy == "auto"
+    for bad in ({"detector": "magic"}, {"detector": "yolo"}, {"camera_timeout_s": 0.0}, {"polcy": "x"}):
+        with pytest.raises(ValueError):
+            parse_options(bad)
+    assert load_runner("auto", shipped=tmp_path / "absent.pt").name == "scripted"
+    assert load_runner("scripted").name == "scripted"
+
+
+def test_learned_policy_gives_attention(tmp_path: Path, frames: Frames) -> None:
+    from policy.checkpoint import save_policy
+    from policy.td3 import TD3Agent, TD3Config
+
+    path = tmp_path / "random_san_td3.pt"
+    save_policy(path, "san-td3", TD3Agent(TD3Config()))
+    runner = load_runner(str(path))
+    assert isinstance(runner, AgentRunner) and runner.spec.depth_height == 48
+    core = PolicyCore(runner, ConeDetector())
+    for k in range(3):
+        out = core.tick(*frames.images(k + 1))
+    assert out.attention is not None and out.attention.shape == (20,)
+    assert np.all(out.attention[:-3] == 0.0) and np.all(out.attention[-3:] > 0.0), "padding rows get none"
+    assert V_MIN_MPS <= out.action[0] <= V_MAX_MPS and abs(out.action[1]) <= W_MAX_RADPS
+
+
+# --- a real node process -------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    with router_in_process() as endpoint:
+        yield endpoint
+
+
+@pytest.fixture
+def session(router: str) -> Iterator[zenoh.Session]:
+    client = open_client(router, connect_timeout_s=5.0)
+    yield client
+    client.close()
+
+
+def start_node(tmp_path: Path, router: str) -> subprocess.Popen[bytes]:
+    profile = tmp_path / "profile.toml"
+    profile.write_text(
+        f'name = "test"\nrobot = "{ROBOT}"\n[zenoh]\nrouter = "{router}"\n'
+        "[rates]\npolicy_hz = 10.0\nheartbeat_hz = 5.0\n[timeouts]\nconnect_s = 5.0\ncamera_s = 0.3\n"
+        '[nodes.policy]\npolicy = "scripted"\n'
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    log = (tmp_path / "node.log").open("wb")  # a file, not a pipe: a full pipe would block the node
+    return subprocess.Popen([sys.executable, "-m", "robot.runtime", "policy", "--profile", str(profile)],
+                            cwd=REPO, env=env, stderr=log)
+
+
+def node_log(tmp_path: Path) -> str:
+    return (tmp_path / "node.log").read_text(errors="replace")[-4000:]
+
+
+class Camera:
+    """Publishes colour+depth pairs with fresh stamps from a thread, as the camera driver would."""
+
+    def __init__(self, session: zenoh.Session, frames: Frames, rate_hz: float = 20.0) -> None:
+        self.colour = TypedPublisher(session, CAMERA_COLOR, ROBOT)
+        self.depth = TypedPublisher(session, CAMERA_DEPTH, ROBOT)
+        self.frames = frames
+        self.period_s = 1.0 / rate_hz
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> Camera:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        next_s = time.monotonic()
+        while not self._stop.is_set():
+            colour, depth = self.frames.images(time.time_ns())
+            self.colour.put(colour)
+            self.depth.put(depth)
+            self.sent += 1
+            next_s += self.period_s
+            self._stop.wait(max(0.0, next_s - time.monotonic()))
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+
+
+class Received:
+    """Everything the node publishes, with arrival times."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.commands: list[tuple[float, VelocityCommand]] = []
+        self.debug: list[PolicyDebug] = []
+        self.targets: list[Target] = []
+        self.beats: list[Heartbeat] = []
+        self._subscribers = [
+            subscribe(session, CMD_POLICY, ROBOT, lambda m: self.commands.append((time.monotonic(), m))),
+            subscribe(session, DEBUG_POLICY, ROBOT, self.debug.append),
+            subscribe(session, TARGET, ROBOT, self.targets.append),
+            subscribe(session, HEARTBEAT, ROBOT, self.beats.append, node="policy"),
+        ]
+
+    def last_debug(self) -> dict[str, float]:
+        return self.debug[-1].values if self.debug else {}
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+
+
+def stop_node(node: subprocess.Popen[bytes]) -> int:
+    if node.poll() is None:
+        node.send_signal(signal.SIGTERM)
+        try:
+            return node.wait(10.0)
+        except subprocess.TimeoutExpired:
+            node.kill()
+            node.wait()
+    return node.returncode
+
+
+def test_node_publishes_commands_at_the_control_rate(
+    tmp_path: Path, router: str, session: zenoh.Session, frames: Frames
+) -> None:
+    received = Received(session)
+    camera = Camera(session, frames)
+    episode = TypedPublisher(session, EPISODE, ROBOT)
+    node = start_node(tmp_path, router)
+    try:
+        assert wait_until(lambda: bool(received.beats) or node.poll() is not None, 20.0)
+        assert node.poll() is None, node_log(tmp_path)
+        camera.start()
+        assert wait_until(lambda: len(received.commands) >= 5, 10.0), f"{len(received.commands)} commands"
+        first = len(received.commands)
+        time.sleep(3.0)
+        window = [at for at, _ in received.commands[first:]]
+        rate = (len(window) - 1) / (window[-1] - window[0])
+        assert 8.5 <= rate <= 11.0, f"{rate:.2f} Hz"
+        for _, command in received.commands:
+            assert V_MIN_MPS <= command.v_mps <= V_MAX_MPS and abs(command.w_radps) <= W_MAX_RADPS
+            assert command.source == "policy:scripted"
+        assert np.mean([command.v_mps for _, command in received.commands[first:]]) > 0.2, "cone ahead: drive"
+
+        with_target = [d for d in received.debug if d.values.get("visible") == 1.0]
+        assert len(with_target) >= 0.9 * len(received.commands), "the cone is in every frame"
+        depth = with_target[-1].values["target_depth_m"]
+        assert depth == pytest.approx(frames.cone_distance_m, abs=0.15)
+        assert {"detect_ms", "act_ms", "latency_ms", "latency_p99_ms", "box_x0", "score"} <= set(with_target[-1].values)
+        assert with_target[-1].attention == (), "the scripted controller has no attention"
+        seen = [t for t in received.targets if t.visible]
+        assert seen and seen[-1].image_width == 640 and seen[-1].depth_m == pytest.approx(depth)
+        assert 0.0 <= seen[-1].box_xyxy[0] < seen[-1].box_xyxy[2] <= 640.0
+        assert 0 < received.targets[-1].stamp_ns <= time.time_ns(), "stamped with the frame's capture time"
+        latencies = np.array([d.values["latency_ms"] for d in with_target])
+        p50, p99 = np.percentile(latencies, (50, 99))
+        print(f"\nframe stamp -> cmd/policy publish: p50 {p50:.1f} ms, p99 {p99:.1f} ms over {len(latencies)} ticks;"
+              f" compute p50 {np.median([d.values['compute_ms'] for d in with_target]):.1f} ms")
+        assert p50 < 80.0, latencies  # frame age (up to one 50 ms camera period) + a few ms of compute
+
+        # An episode start resets the histories (the first row of the new episode pairs with no action).
+        steps_before = received.last_debug()["history_steps"]
+        assert steps_before >= 20
+        episode.put(Episode(event="start", episode=7, seed=1, scenario="static4"))
+        assert wait_until(lambda: received.last_debug().get("episode_resets") == 1.0, 3.0)
+        assert received.last_debug()["history_steps"] < steps_before
+        assert wait_until(lambda: received.last_debug().get("episode") == 7.0, 3.0)
+
+        # No frames: no commands (the supervisor's stale-policy timeout stops the robot), but counted.
+        camera.stop()
+        time.sleep(0.5)  # past the 0.3 s camera timeout
+        count = len(received.commands)
+        time.sleep(0.6)
+        assert len(received.commands) == count, "a stale camera must not produce commands"
+        assert received.last_debug().get("skipped_stale", 0.0) >= 3
+        assert node.poll() is None
+    finally:
+        camera.stop()
+        code = stop_node(node)
+        received.close()
+    assert code == 0, node_log(tmp_path)
+
+
+def test_node_survives_garbage_frames(tmp_path: Path, router: str, session: zenoh.Session, frames: Frames) -> None:
+    received = Received(session)
+    colour_key, depth_key = CAMERA_COLOR.key(ROBOT), CAMERA_DEPTH.key(ROBOT)
+    colour_pub, depth_pub = TypedPublisher(session, CAMERA_COLOR, ROBOT), TypedPublisher(session, CAMERA_DEPTH, ROBOT)
+    node = start_node(tmp_path, router)
+    try:
+        assert wait_until(lambda: bool(received.beats) or node.poll() is not None, 20.0)
+        assert node.poll() is None, node_log(tmp_path)
+        rng = np.random.default_rng(0)
+        deadline = time.monotonic() + 1.5
+        while time.monotonic() < deadline:
+            # Not msgpack at all, then valid messages the policy cannot use.
+            session.put(colour_key, rng.bytes(1000))
+            session.put(depth_key, b"\x93\x01\x02")
+            stamp = time.time_ns()
+            colour_pub.put(Image.from_array(frames.rgb[..., 0], "mono8", stamp_ns=stamp))
+            depth_pub.put(Image.from_array(frames.z16, "z16", stamp_ns=stamp))
+            time.sleep(0.05)
+        assert wait_until(lambda: received.last_debug().get("skipped_bad_frame", 0.0) >= 5, 3.0), received.last_debug()
+        values = received.last_debug()
+        assert values["rejected_color"] >= 10 and values["rejected_depth"] >= 10
+        assert not received.commands, "nothing usable arrived: no command"
+        beats = len(received.beats)
+        assert wait_until(lambda: len(received.beats) > beats + 2, 3.0), "the loop still runs"
+        # Colour and depth from different captures are not one observation.
+        for _ in range(5):
+            colour, depth = frames.images(time.time_ns())
+            depth.stamp_ns -= 200_000_000
+            colour_pub.put(colour)
+            depth_pub.put(depth)
+            time.sleep(0.1)
+        assert wait_until(lambda: received.last_debug().get("skipped_unpaired", 0.0) >= 2, 3.0)
+        assert not received.commands
+        # Good frames again: commands resume.
+        camera = Camera(session, frames).start()
+        try:
+            assert wait_until(lambda: len(received.commands) >= 3, 5.0)
+        finally:
+            camera.stop()
+        assert node.poll() is None
+    finally:
+        code = stop_node(node)
+        received.close()
+    assert code == 0, node_log(tmp_path)
