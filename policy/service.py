@@ -501,6 +501,7 @@ class PolicyServiceNode(Node):
             "n_detections": float(out.n_detections),
             "history_steps": float(self.core.builder.steps if self.core else 0),
             "frame_age_ms": (tick_ns - colour.stamp_ns) / 1e6,
+            "transport_ms": (colour.recv_ns - colour.stamp_ns) / 1e6,
             "pair_skew_ms": (depth.stamp_ns - colour.stamp_ns) / 1e6,
             "latency_ms": latency_ms,
         })

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import os
 import subprocess
 import sys
 import threading
@@ -56,7 +55,7 @@ from robot.messages import (
     Target,
     VelocityCommand,
 )
-from robot.platform import FOOTPRINT_RADIUS_M, V_MAX_MPS, W_MAX_RADPS
+from robot.platform import FOOTPRINT_RADIUS_M
 from robot.runtime import Node, NodeContext, load_profile, run_node
 from robot.session import LOOPBACK_HOST, TypedSubscriber
 from robot.topics import (
@@ -105,6 +104,7 @@ TARGET_DEPTH = "policy/target_depth_m"
 SAFETY = "safety/state"
 SAFETY_EVENTS = "safety/events"
 EPISODE_EVENTS = "events/episode"
+POLICY_EVENTS = "events/policy"
 LATENCY = "latency"
 HEALTH = "health"
 
@@ -167,7 +167,7 @@ def make_blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.Spatial2DView(origin=COLOR, name="RGB + detection"),
                 rrb.Spatial2DView(origin=DEPTH, name="Depth"),
-                rrb.TextLogView(origin="/", contents=[f"{SAFETY_EVENTS}", f"{EPISODE_EVENTS}"], name="Events"),
+                rrb.TextLogView(origin="/", contents=[SAFETY_EVENTS, EPISODE_EVENTS, POLICY_EVENTS], name="Events"),
             ),
             rrb.Vertical(
                 rrb.Spatial2DView(origin=MAP, name="Top-down map (x right, y up)"),
@@ -190,12 +190,10 @@ def make_blueprint() -> rrb.Blueprint:
 
 def log_static_styles(rec: rr.RecordingStream) -> None:
     """Series names and colours, state colours: logged once, static."""
-    for axis, limit in (("v", V_MAX_MPS), ("w", W_MAX_RADPS)):
+    for axis in ("v", "w"):
         rec.log(f"{COMMANDS}/{axis}/policy", rr.SeriesLines(colors=[(255, 160, 0)], names=["policy"]), static=True)
         rec.log(f"{COMMANDS}/{axis}/safe", rr.SeriesLines(colors=[(30, 120, 255)], names=["safe"], widths=[2.0]),
                 static=True)
-        rec.log(f"{COMMANDS}/{axis}/limit", rr.SeriesLines(colors=[(120, 120, 120)], names=["limit"]), static=True)
-        rec.log(f"{COMMANDS}/{axis}/limit", rr.Scalars(limit), static=True)
     rec.log(SAFETY, rr.StateConfiguration(values=list(SAFETY_COLOURS), labels=list(SAFETY_COLOURS),
                                           colors=list(SAFETY_COLOURS.values())), static=True)
 
@@ -256,7 +254,7 @@ def log_command(rec: rr.RecordingStream, command: VelocityCommand, which: str) -
     rec.log(f"{COMMANDS}/w/{which}", rr.Scalars(command.w_radps))
 
 
-POLICY_LATENCIES = ("latency_ms", "frame_age_ms", "detect_ms", "observe_ms", "act_ms", "compute_ms")
+POLICY_LATENCIES = ("latency_ms", "frame_age_ms", "transport_ms", "detect_ms", "observe_ms", "act_ms", "compute_ms")
 
 
 def log_policy_debug(rec: rr.RecordingStream, debug: PolicyDebug) -> None:
@@ -400,6 +398,7 @@ class DashboardLogger:
         self._last_image_s = {"color": -math.inf, "depth": -math.inf}
         self._last_event_s = -math.inf
         self._last_state: str | None = None
+        self._policy_text: str | None = None
         self._pedestrians: bool | None = None
         self.logged: dict[str, int] = {}
         log_static_styles(rec)
@@ -410,8 +409,8 @@ class DashboardLogger:
     def image_due(self, kind: str, now_s: float) -> bool:
         """Throttle: whether a `kind` ('color' or 'depth') frame may be logged at `now_s` (monotonic)."""
         hz = self.options.image_hz if kind == "color" else self.options.depth_hz
-        # Half a period of slack, so a 10 Hz limit on a 10 Hz loop does not drop every other frame on jitter.
-        return now_s - self._last_image_s[kind] >= 0.5 / hz if hz >= 1e6 else now_s - self._last_image_s[kind] >= 0.95 / hz
+        # 5 % slack, so a 10 Hz limit on a 10 Hz loop does not drop every other frame on jitter.
+        return now_s - self._last_image_s[kind] >= 0.95 / hz
 
     def color(self, image: Image, now_s: float) -> None:
         if self.image_due("color", now_s) and log_color(self.rec, image, self.options.jpeg_quality):
@@ -439,6 +438,10 @@ class DashboardLogger:
             log_command(rec, message, "safe")
         elif suffix == DEBUG_POLICY.suffix:
             log_policy_debug(rec, message)
+            if message.text != self._policy_text:  # "scripted: target", "no command: camera frames stale", ...
+                self._policy_text = message.text
+                rec.log(POLICY_EVENTS, rr.TextLog(message.text, level="WARN" if "no command" in message.text
+                                                  else "INFO"))
         elif suffix == SAFETY_STATE.suffix:
             self._last_event_s = log_safety_state(rec, message, self._last_event_s, self._last_state)
             self._last_state = message.state
@@ -621,10 +624,7 @@ class DashboardNode(Node):
 
     def teardown(self, ctx: NodeContext) -> None:
         if self.rec is not None:
-            try:
-                self.rec.flush(timeout_sec=5.0)
-            except TypeError:
-                self.rec.flush()
+            self.rec.flush(timeout_sec=5.0)
             self.rec.disconnect()
         if self.viewer is not None:
             self.viewer.stop()
@@ -658,5 +658,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("RERUN_STRICT", "0")
     sys.exit(main())

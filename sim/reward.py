@@ -18,8 +18,9 @@ from safety.rules import Outcome
 class RewardConfig:
     """All reward constants (ours, not the paper's: its values are not in the text we have)."""
 
-    step_penalty: float = -0.05
-    """4.3.1 constant penalty per step."""
+    step_penalty: float = -0.2
+    """4.3.1 constant penalty per step; larger than the view rewards, so idling while looking at the target
+    costs reward (a smaller one let TD3 settle on turning in place)."""
     distance_gain: float = 8.0
     """4.3.2 reward per metre the gap to the target shrinks."""
     view_visible: float = 0.05

@@ -17,10 +17,10 @@ when the loop falls behind, the world catches up at most `MAX_CATCH_UP_STEPS` st
 rest (`SimTruth.slipped_steps`; the world's clock then lags the host's). Reproducible numbers come from
 `sanav eval` (in-process, lockstep); the sim profile tests the stack.
 
-Episodes: the node's options start one (`scenario`, `seed`, `episode`, `autostart`); an `Episode` on
-`episode/request` with event "start" starts episode N with seed S in a scenario (empty: the current one; a
-repeat of the running episode is ignored, so requests may be resent), "end" aborts the running one. After an
-end the world holds still until the next start; its sensors keep streaming.
+Episodes: the node's options start one (`scenario`, or `$SANAV_SIM_SCENARIO` when set; `seed`, `episode`,
+`autostart`); an `Episode` on `episode/request` with event "start" starts episode N with seed S in a scenario
+(empty: the current one; a repeat of the running episode is ignored, so requests may be resent), "end" aborts
+the running one. After an end the world holds still until the next start; its sensors keep streaming.
 
 MuJoCo's renderer costs 20-80 ms a frame here, so colour and depth are rendered on a worker thread from a
 snapshot of the world taken on the loop thread (a second `World` of the same scenario, placed at the snapshot):
@@ -87,6 +87,8 @@ CAMERA_FRAME = "camera_color_optical"
 ODOM_FRAME = "odom"
 RANGE_FRAME = "ultrasonic_front"
 WORLD_FRAME = "world"
+SCENARIO_ENV = "SANAV_SIM_SCENARIO"
+"""When set, overrides the `scenario` option: how `sanav sim --scenario` reaches the world without a profile."""
 _SENSOR_STREAM = 0x5E75
 """Mixed into the sensor noise seed so it never shares a stream with the env's own generator."""
 
@@ -349,6 +351,8 @@ class SimWorldNode(Node):
 
     def __init__(self, options: Mapping[str, Any] | None = None) -> None:
         super().__init__(options)
+        if scenario := os.environ.get(SCENARIO_ENV):
+            self.options["scenario"] = scenario
         try:
             self.config = msgspec.convert(self.options, SimWorldOptions)
         except msgspec.ValidationError as exc:
@@ -374,6 +378,7 @@ class SimWorldNode(Node):
         self._commands: TypedSubscriber | None = None
         self._autostart: Scenario | None = None
         self._tick_s = time.monotonic()
+        self._slip_logged_s = -math.inf
 
     # -- lifecycle -----------------------------------------------------------------------------------------
     def setup(self, ctx: NodeContext) -> None:
@@ -410,7 +415,10 @@ class SimWorldNode(Node):
         if self.running:
             if dropped:
                 self._epoch_ns += round(dropped * WORLD_PERIOD_S * 1e9)
-                log.warning("sim_world: %d world step(s) dropped, the loop fell behind real time", dropped)
+                if now - self._slip_logged_s >= 5.0:
+                    log.warning("sim_world: the loop fell behind real time: %d world step(s) dropped so far",
+                                self.pacer.dropped)
+                    self._slip_logged_s = now
             for _ in range(steps):
                 self._step_world(now)
                 if not self.running:
@@ -475,13 +483,18 @@ class SimWorldNode(Node):
             return
         if self.running:
             self._end("aborted")
-        self._start(key, scenario)
+        try:
+            self._start(key, scenario)
+        except Exception:  # e.g. a scenario whose obstacles cannot be placed: refuse it, keep the node
+            self.requests_rejected += 1
+            log.exception("sim_world: episode %d of %s could not start", key.episode, key.scenario)
 
     def _start(self, key: EpisodeKey, scenario: Scenario) -> None:
         if self.env is None or self.env.scenario != scenario:
+            env = CrowdNavEnv(scenario=scenario)
             if self.env is not None:
                 self.env.close()
-            self.env = CrowdNavEnv(scenario=scenario)
+            self.env = env
         self.env.reset(seed=key.seed)
         world = self.env.world
         self.odometry = NoisyOdometry(world.config.odometry_noise, np.random.default_rng([key.seed, _SENSOR_STREAM, 2]))

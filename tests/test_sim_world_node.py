@@ -114,11 +114,13 @@ def test_sensor_messages() -> None:
     assert info.fx == pytest.approx(320.0 / math.tan(math.radians(69.4 / 2))) and info.problem() is None
 
 
-def test_bad_options_are_refused() -> None:
+def test_options(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(ValueError, match="camrea_hz"):
         SimWorldNode({"camrea_hz": 10.0})
     with pytest.raises(ValueError, match="camera size"):
         SimWorldNode({"width": 4000})
+    monkeypatch.setenv("SANAV_SIM_SCENARIO", "room_static")
+    assert SimWorldNode({"scenario": "static4"}).config.scenario == "room_static", "how `sanav sim` passes it"
 
 
 # --- the node in a child process -----------------------------------------------------------------------------
@@ -225,7 +227,8 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[World]:
             f'[nodes.sim_world]\nscenario = "{scenarios["bench"]}"\nseed = 3\nepisode = 0\n'
             "width = 640\nheight = 480\ncamera_hz = 10.0\n"
         )
-        env = {key: value for key, value in os.environ.items() if key not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
+        env = {key: value for key, value in os.environ.items()
+               if key not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "SANAV_SIM_SCENARIO")}
         env["PYTHONPATH"] = str(REPO)
         env.setdefault("MUJOCO_GL", "egl")
         log_path = directory / "node.log"
