@@ -43,9 +43,8 @@ units_dir="$root/etc/systemd/system"
 udev_rule="$root/etc/udev/rules.d/99-sanav-realsense.rules"
 state="$root/var/lib/sanav"
 nodes=(base ultrasonic realsense safety policy dashboard)
-units=(sanav-router.service sanav-can.service "${nodes[@]/#/sanav-}")
-units=("${units[@]/%/}")
-for i in "${!units[@]}"; do [[ "${units[$i]}" == *.service ]] || units[$i]="${units[$i]}.service"; done
+units=(sanav-router.service sanav-can.service)
+for node in "${nodes[@]}"; do units+=("sanav-$node.service"); done
 system=1
 [ -z "$root" ] || system=0
 

@@ -17,13 +17,14 @@ no target this tick, only a debug message saying why; the supervisor's stale-pol
 robot. Every such tick is counted. An `episode` start resets the histories, as `env.reset()` does.
 
 The policy is the shipped learned one (`policy/shipped/san_td3.pt`) when present, else the scripted
-baseline; `[nodes.policy] policy = "scripted" | "auto" | "PATH.pt"` chooses.
+baseline; `[nodes.policy] policy = "scripted" | "auto" | "PATH.pt"` chooses, `$SANAV_POLICY` overrides it.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -50,6 +51,8 @@ from sim.observation import ObservationSpec
 log = logging.getLogger("sanav.policy")
 
 SHIPPED_POLICY = Path(__file__).resolve().parent / "shipped" / "san_td3.pt"
+POLICY_ENV = "SANAV_POLICY"
+"""When set, overrides the `policy` option: how `sanav sim --policy` reaches the node without a profile."""
 TRAINING_CAMERA = D435Config()
 """The simulated D435 the policy was trained with: its MinZ and range define valid depth."""
 
@@ -352,6 +355,8 @@ class PolicyServiceNode(Node):
 
     def __init__(self, options: Mapping[str, Any] | None = None) -> None:
         super().__init__(options)
+        if os.environ.get(POLICY_ENV):
+            self.options["policy"] = os.environ[POLICY_ENV]
         self.settings = parse_options(self.options)
         self.frames = FrameBuffer()
         self.core: PolicyCore | None = None

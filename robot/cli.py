@@ -79,6 +79,62 @@ def _summary_table(summary: dict) -> Table:
     return table
 
 
+@app.command()
+def sim(
+    scenario: Annotated[str, typer.Option(help="Built-in scenario name or a TOML file.")] = "dynamic8",
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes; episode i uses seed + i.")] = 3,
+    seed: Annotated[int, typer.Option()] = 0,
+    policy: Annotated[str | None, typer.Option(help="'scripted', a checkpoint path, or the shipped policy.")] = None,
+    viewer: Annotated[str, typer.Option(help="none, or web: rerun's web viewer on 127.0.0.1.")] = "none",
+    record: Annotated[Path | None, typer.Option(help="Record the dashboard to this .rrd file.")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write the summary as JSON here.")] = None,
+    log_dir: Annotated[Path | None, typer.Option(help="Folder for the nodes' logs (default: a temp folder).")] = None,
+) -> None:
+    """The whole stack as processes over zenoh with fake drivers: router, sim world, safety, policy, dashboard."""
+    from policy.evaluation import write_json
+    from robot.stack import NodeDied, Stack, summarise_stack
+
+    _scenario_or_exit(scenario)
+    if viewer not in ("none", "web"):
+        _fail(f"--viewer {viewer!r}: expected none or web")
+    if policy not in (None, "scripted", "auto") and not Path(policy).is_file():
+        _fail(f"policy {policy}: no such checkpoint file")
+    stack = Stack(scenario, policy, viewer=viewer, record=record, log_dir=log_dir)
+    console.print(f"sanav sim: {scenario}, {episodes} episodes from seed {seed}; node logs in {stack.log_dir}")
+
+    def report(r) -> None:
+        world = f" (world: {r.world_outcome})" if r.world_outcome and r.world_outcome != "aborted" else ""
+        console.print(f"episode {r.index + 1:3d} seed {r.seed}: {r.outcome:9s}{world} {r.time_s:5.1f} s, "
+                      f"min clearance {r.min_clearance_m:.2f} m  {r.supervisor_reason}", highlight=False)
+
+    code = 0
+    try:
+        stack.start()
+        if viewer == "web":
+            console.print("dashboard: rerun web viewer on http://127.0.0.1:9090 (see the dashboard log for the URL)")
+        records = stack.run_episodes(episodes, seed, on_episode=report)
+    except NodeDied as exc:
+        err_console.print(f"[bold red]error:[/] {exc}", soft_wrap=True, highlight=False)
+        code = 1
+        records = []
+    except KeyboardInterrupt:
+        err_console.print("interrupted: stopping every node")
+        code = 130
+        records = []
+    finally:
+        stack.stop()
+    if records:
+        summary = summarise_stack(records, scenario, policy or "shipped", seed)
+        lo, hi = summary["success_ci95"]
+        console.print(
+            f"summary: success {summary['success_rate']:.3f} [{lo:.3f}, {hi:.3f}], collision "
+            f"{summary['collision_rate']:.3f}, timeout/other {summary['timeout_rate']:.3f} over {len(records)} episodes"
+        )
+        if json_path:
+            write_json(summary, json_path)
+    raise typer.Exit(code)
+
+
 @app.command("eval")
 def eval_cmd(
     scenario: Annotated[str, typer.Option(help="Built-in scenario name or a TOML file.")] = "dynamic8",

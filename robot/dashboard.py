@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import subprocess
 import sys
 import threading
@@ -76,6 +77,9 @@ from robot.topics import (
 log = logging.getLogger("sanav.dashboard")
 
 APPLICATION_ID = "sanav"
+VIEWER_ENV = "SANAV_VIEWER"
+RECORD_ENV = "SANAV_RECORD"
+"""When set, these override the `viewer` and `record` options: how `sanav sim --viewer/--record` reach the node."""
 TIMELINE = "time"
 """Source time of each message (its stamp), so frames, commands and states line up by when they happened."""
 
@@ -438,10 +442,12 @@ class DashboardLogger:
             log_command(rec, message, "safe")
         elif suffix == DEBUG_POLICY.suffix:
             log_policy_debug(rec, message)
-            if message.text != self._policy_text:  # "scripted: target", "no command: camera frames stale", ...
-                self._policy_text = message.text
-                rec.log(POLICY_EVENTS, rr.TextLog(message.text, level="WARN" if "no command" in message.text
-                                                  else "INFO"))
+            # The policy's status, on change only: "publishing", or why it publishes no command.
+            skipping = message.text.startswith("no command")
+            status = message.text if skipping else "publishing commands"
+            if status != self._policy_text:
+                self._policy_text = status
+                rec.log(POLICY_EVENTS, rr.TextLog(status, level="WARN" if skipping else "INFO"))
         elif suffix == SAFETY_STATE.suffix:
             self._last_event_s = log_safety_state(rec, message, self._last_event_s, self._last_state)
             self._last_state = message.state
@@ -569,6 +575,9 @@ class DashboardNode(Node):
 
     def __init__(self, options: Mapping[str, Any] | None = None) -> None:
         super().__init__(options)
+        for key, variable in (("viewer", VIEWER_ENV), ("record", RECORD_ENV)):
+            if os.environ.get(variable):
+                self.options[key] = os.environ[variable]
         self.settings = parse_options(self.options)
         self.inbox: deque[tuple[str, Any]] = deque(maxlen=self.settings.inbox_size)
         self.dropped = 0

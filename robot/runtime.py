@@ -342,6 +342,7 @@ NODE_FACTORIES: dict[str, str] = {
     "sim_world": "sim.world_node:SimWorldNode",
     "policy": "policy.service:PolicyServiceNode",
     "dashboard": "robot.dashboard:DashboardNode",
+    "hil_rig": "drivers.hil_rig_node:HilRigNode",
 }
 """Node name -> 'module:attribute' of its `Node` subclass (imported only when that node runs)."""
 

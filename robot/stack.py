@@ -10,6 +10,7 @@ Ctrl-C.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
@@ -141,20 +142,16 @@ class Stack:
             self.session = None
         for proc in reversed(self.processes):
             if proc.popen.poll() is None:
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.killpg(proc.popen.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
         deadline = time.monotonic() + 5.0
         for proc in self.processes:
             remaining = max(0.0, deadline - time.monotonic())
             try:
                 proc.popen.wait(timeout=remaining)
             except subprocess.TimeoutExpired:
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.killpg(proc.popen.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
                 proc.popen.wait(timeout=5.0)
 
     # -- episodes -----------------------------------------------------------------------------------------

@@ -113,7 +113,7 @@ CMD_POLICY = Topic("cmd/policy", VelocityCommand, CONTROL, "the policy's propose
 CMD_SAFE = Topic("cmd/safe", VelocityCommand, SAFETY, "the safety supervisor's gated command: the only one the base obeys")
 SAFETY_STATE = Topic("safety/state", SafetyState, SAFETY, "supervisor state, reason and transitions")
 ESTOP = Topic("estop", EStop, SAFETY, "emergency stop request")
-EPISODE = Topic("episode", Episode, STATUS, "simulation episode start/end and outcome")
+EPISODE = Topic("episode", Episode, Qos(Priority.INTERACTIVE_LOW, drop=False), "simulation episode start/end and outcome")
 HEARTBEAT = Topic("heartbeat/{node}", Heartbeat, STATUS, "per-node heartbeat from inside its main loop")
 DEBUG_POLICY = Topic("debug/policy", PolicyDebug, STATUS, "policy internals for the dashboard")
 DEBUG_SAFETY = Topic("debug/safety", PolicyDebug, STATUS, "supervisor internals: input rejections, holds, margins")

@@ -58,6 +58,12 @@ from robot.topics import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def node_env() -> dict[str, str]:
+    """This environment without the overrides `sanav sim` sets, so the profile written here decides."""
+    env = {k: v for k, v in os.environ.items() if k not in ("SANAV_POLICY", "SANAV_VIEWER", "SANAV_RECORD")}
+    return {**env, "PYTHONPATH": str(REPO)}
 ROBOT = "dashtest"
 T0 = 1_800_000_000_000_000_000
 TICKS = 30
@@ -160,6 +166,7 @@ def test_recording_has_every_panel_with_the_expected_counts(recorded) -> None:
         dash.SAFETY: 2,  # running, then succeeded: changes only
         dash.SAFETY_EVENTS: 2,  # each transition once, though every state message repeats them
         dash.EPISODE_EVENTS: 2,
+        dash.POLICY_EVENTS: 1,  # "publishing commands", once: status changes only
         f"{dash.MAP}/walls": 1,
     }
     for entity, count in expected.items():
@@ -201,6 +208,13 @@ def test_options_are_checked() -> None:
     for bad in ({"viewer": "native"}, {"image_hz": 0}, {"jpeg_quality": 0}, {"web_port": 0}, {"recrod": "x"}):
         with pytest.raises(ValueError):
             parse_options(bad)
+
+
+def test_viewer_and_record_from_the_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("SANAV_RECORD", str(tmp_path / "x.rrd"))
+    monkeypatch.setenv("SANAV_VIEWER", "web")
+    settings = DashboardNode({"record": ""}).settings
+    assert settings.record == str(tmp_path / "x.rrd") and settings.viewer == "web"
 
 
 def test_memory_stays_bounded_over_a_long_run() -> None:
@@ -292,7 +306,7 @@ def test_node_records_what_it_hears(tmp_path: Path, router: str) -> None:
     )
     log_file = (tmp_path / "node.log").open("wb")
     node = subprocess.Popen([sys.executable, "-m", "robot.runtime", "dashboard", "--profile", str(profile)],
-                            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stderr=log_file)
+                            cwd=REPO, env=node_env(), stderr=log_file)
     session: zenoh.Session = open_client(router, connect_timeout_s=5.0)
     beats: list[Heartbeat] = []
     listener = subscribe(session, HEARTBEAT, ROBOT, beats.append, node="dashboard")

@@ -37,6 +37,7 @@ from robot.messages import (
     Range,
     RejectReason,
     SafetyState,
+    SimTruth,
     StateTransition,
     Target,
     VelocityCommand,
@@ -74,6 +75,11 @@ def samples(small_images: bool = False) -> dict[type[Message], Message]:
                          outcome="success", elapsed_s=12.3),
         BaseFault: BaseFault(seq=11, stamp_ns=STAMP, active=True, code="deadman", detail="no cmd/safe for 0.2 s"),
         PolicyDebug: PolicyDebug(seq=12, stamp_ns=STAMP, values={"q1": 3.5, "inference_ms": 4.2}, text="ok"),
+        SimTruth: SimTruth(seq=13, stamp_ns=STAMP, frame_id="world", episode=3, elapsed_s=4.2,
+                           robot_pose=(0.5, -1.0, 0.3), robot_twist=(0.2, -0.1), target_xy=(2.0, 1.0),
+                           obstacle_xy=((0.0, 0.5), (1.0, -1.5)), obstacle_radius_m=0.05, target_gap_m=1.4,
+                           obstacle_gap_m=0.3, wall_gap_m=1.2, outcome=None, commands_accepted=40,
+                           commands_rejected=2),
     }
 
 
@@ -298,7 +304,8 @@ def test_topic_keys() -> None:
     assert topics.HEARTBEAT.wildcard("burger") == "sanav/burger/heartbeat/*"
     assert topics.liveliness_key("burger", "safety") == "sanav/burger/node/safety"
     expected = {"camera/color", "camera/depth", "camera/info", "range/front", "odom", "target", "cmd/policy",
-                "cmd/safe", "safety/state", "estop", "episode", "heartbeat/{node}", "debug/policy", "base/fault"}
+                "cmd/safe", "safety/state", "estop", "episode", "heartbeat/{node}", "debug/policy", "base/fault",
+                "debug/safety", "episode/request", "sim/truth"}
     assert set(topics.BY_SUFFIX) == expected and len(topics.TOPICS) == len(expected)
     assert all(topic.message in MESSAGE_TYPES for topic in topics.TOPICS)
     assert topics.CMD_SAFE.message is VelocityCommand and not topics.CMD_SAFE.qos.drop

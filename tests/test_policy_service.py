@@ -27,6 +27,7 @@ from policy.service import (
     FrameBuffer,
     FrameError,
     PolicyCore,
+    PolicyServiceNode,
     ScriptedRunner,
     load_runner,
     parse_options,
@@ -40,6 +41,12 @@ from sim.d435 import D435Config
 from sim.env import CrowdNavEnv
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def node_env() -> dict[str, str]:
+    """This environment without the overrides `sanav sim` sets, so the profile written here decides."""
+    env = {k: v for k, v in os.environ.items() if k not in ("SANAV_POLICY", "SANAV_VIEWER", "SANAV_RECORD")}
+    return {**env, "PYTHONPATH": str(REPO)}
 ROBOT = "policytest"
 SEED_CONE_AHEAD = 4
 """static4 with this seed starts with the cone in view, about 3.6 m ahead."""
@@ -161,6 +168,13 @@ def test_options_and_policy_choice(tmp_path: Path) -> None:
     assert load_runner("scripted").name == "scripted"
 
 
+def test_policy_option_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SANAV_POLICY", "scripted")
+    assert PolicyServiceNode({"policy": "auto"}).settings.policy == "scripted"
+    monkeypatch.delenv("SANAV_POLICY")
+    assert PolicyServiceNode({"policy": "auto"}).settings.policy == "auto"
+
+
 def test_learned_policy_gives_attention(tmp_path: Path, frames: Frames) -> None:
     from policy.checkpoint import save_policy
     from policy.td3 import TD3Agent, TD3Config
@@ -200,7 +214,7 @@ def start_node(tmp_path: Path, router: str) -> subprocess.Popen[bytes]:
         "[rates]\npolicy_hz = 10.0\nheartbeat_hz = 5.0\n[timeouts]\nconnect_s = 5.0\ncamera_s = 0.3\n"
         '[nodes.policy]\npolicy = "scripted"\n'
     )
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = node_env()
     log = (tmp_path / "node.log").open("wb")  # a file, not a pipe: a full pipe would block the node
     return subprocess.Popen([sys.executable, "-m", "robot.runtime", "policy", "--profile", str(profile)],
                             cwd=REPO, env=env, stderr=log)
