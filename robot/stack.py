@@ -11,6 +11,7 @@ Ctrl-C.
 from __future__ import annotations
 
 import contextlib
+import contextlib
 import math
 import os
 import signal
@@ -135,10 +136,8 @@ class Stack:
     def stop(self) -> None:
         """SIGTERM every process group, then SIGKILL what is left after a grace period."""
         if self.session is not None:
-            try:
+            with contextlib.suppress(Exception):  # closing a session whose router already died
                 self.session.close()
-            except Exception:  # closing a session whose router already died
-                pass
             self.session = None
         for proc in reversed(self.processes):
             if proc.popen.poll() is None:
@@ -241,10 +240,8 @@ class Stack:
                     time.sleep(0.05)
         finally:
             for sub in subs:
-                try:
+                with contextlib.suppress(Exception):  # the session may be gone already
                     sub.undeclare()
-                except Exception:  # the session may be gone already
-                    pass
         return records
 
 
