@@ -11,7 +11,6 @@ Ctrl-C.
 from __future__ import annotations
 
 import contextlib
-import contextlib
 import math
 import os
 import signal
