@@ -1,9 +1,13 @@
 """The policy service node: camera frames in, the policy's command proposal out, at the training control rate.
 
-Data flow per control tick (10 Hz, `robot.platform.CONTROL_PERIOD_S`, the period the policy was trained at):
+Data flow per control step (10 Hz, `robot.platform.CONTROL_PERIOD_S`, the period the policy was trained at):
 
 1. take the newest colour frame and the depth frame closest to it in time (the subscriber callbacks only
-   store the latest few frames; nothing is queued, so a slow tick never works through a backlog);
+   store the latest few frames; nothing is queued, so a slow step never works through a backlog). By
+   default a step starts on the first new frame once a period has passed (`trigger = "frame"`, polled at
+   100 Hz): on a fixed 10 Hz tick a 10 Hz camera out of phase with the loop would make every frame wait up
+   to a period (measured in the sim stack: 94 ms from frame stamp to step); `trigger = "rate"` is that
+   fixed tick;
 2. detect the target in the colour frame (`policy.detection`), read its depth from the depth frame aligned
    to colour (`target_depth_from_box`, the box mapped into the depth frame's pixels);
 3. build the observation as the simulator does (`policy.observation_builder`): depth pooled to the
@@ -61,7 +65,13 @@ class PolicyServiceOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     """`[nodes.policy]` in a profile; an unknown key is an error, not silently ignored."""
 
     rate_hz: float | None = None
-    """Overrides `rates.policy_hz` (read by the runtime); anything but 10 Hz differs from training."""
+    """The control rate, overriding `rates.policy_hz`; anything but 10 Hz differs from training."""
+    trigger: str = "frame"
+    """'frame': act on the first new frame pair once a control period has passed (the loop polls at
+    `poll_hz`), so a frame waits for the policy only as long as the poll; 'rate': act on a fixed 10 Hz tick
+    with whatever pair is newest (a 10 Hz camera out of phase with the loop then ages every frame by up
+    to a period before it is used)."""
+    poll_hz: float = 100.0
     policy: str = "auto"
     """'auto' (the shipped policy if present, else scripted), 'scripted', or a checkpoint path."""
     detector: str = "cone"
@@ -83,6 +93,10 @@ class PolicyServiceOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     def __post_init__(self) -> None:
         if self.rate_hz is not None and not self.rate_hz > 0.0:
             raise ValueError("[nodes.policy] rate_hz must be > 0")
+        if self.trigger not in ("frame", "rate"):
+            raise ValueError(f"[nodes.policy] trigger {self.trigger!r}: expected 'frame' or 'rate'")
+        if not self.poll_hz > 0.0:
+            raise ValueError("[nodes.policy] poll_hz must be > 0")
         if self.camera_timeout_s is not None and not self.camera_timeout_s > 0.0:
             raise ValueError("[nodes.policy] camera_timeout_s must be > 0")
         if not self.pair_tolerance_s >= 0.0:
@@ -324,6 +338,11 @@ class FrameBuffer:
         with self._lock:
             self._depth.append((image, self._monotonic()))
 
+    def newest_colour_arrival(self) -> float | None:
+        """When the newest colour frame arrived (monotonic), or None before the first."""
+        with self._lock:
+            return self._colour[-1][1] if self._colour else None
+
     def newest_pair(self, now_s: float, max_age_s: float, tolerance_s: float) -> tuple[Image, Image] | str:
         """The newest colour frame and the depth frame nearest it in capture time, or why there is none."""
         with self._lock:
@@ -345,6 +364,24 @@ class FrameBuffer:
 
 
 SKIP_REASONS = ("missing", "stale", "unpaired", "bad_frame", "policy_error")
+EARLY_FRACTION = 0.8
+"""A frame that arrived at least this fraction of a period after the last step's frame starts a step: a
+30 Hz camera then steps on every third frame, a 20 Hz one on every other, a 10 Hz one on each despite jitter."""
+LATE_FRACTION = 1.5
+"""Without such a frame, a step runs anyway this many periods after the last (reusing a fresh-enough frame,
+or reporting the camera missing or stale)."""
+
+
+def control_due(now_s: float, last_step_s: float, last_frame_at_s: float, newest_frame_at_s: float | None,
+                period_s: float) -> bool:
+    """Frame-triggered control: step on a new enough frame, or late without one (all on one monotonic clock).
+
+    Measuring from the previous step's *frame arrival*, not the step itself, keeps the poll's delay from
+    adding up into the phase.
+    """
+    if now_s - last_step_s >= LATE_FRACTION * period_s:
+        return True
+    return newest_frame_at_s is not None and newest_frame_at_s - last_frame_at_s >= EARLY_FRACTION * period_s
 
 
 class PolicyServiceNode(Node):
@@ -358,6 +395,11 @@ class PolicyServiceNode(Node):
         if os.environ.get(POLICY_ENV):
             self.options["policy"] = os.environ[POLICY_ENV]
         self.settings = parse_options(self.options)
+        if self.settings.trigger == "frame":
+            self.options["rate_hz"] = self.settings.poll_hz  # the runtime's loop polls; control runs at rate_hz
+        self.control_period_s = CONTROL_PERIOD_S
+        self._last_step_s = -math.inf
+        self._last_frame_at_s = -math.inf
         self.frames = FrameBuffer()
         self.core: PolicyCore | None = None
         self.counts: dict[str, int] = {"ticks": 0, "published": 0, "reused_frames": 0, "episode_resets": 0,
@@ -377,12 +419,14 @@ class PolicyServiceNode(Node):
     def setup(self, ctx: NodeContext) -> None:
         settings = self.settings
         self._camera_timeout_s = settings.camera_timeout_s or ctx.profile.timeouts.camera_s
-        if not math.isclose(1.0 / ctx.rate_hz, CONTROL_PERIOD_S, rel_tol=1e-6):
-            log.warning("policy: running at %.3g Hz, but the policy was trained at %.3g Hz", ctx.rate_hz,
+        control_hz = ctx.rate_hz if settings.trigger == "rate" else settings.rate_hz or ctx.profile.rates.policy_hz
+        self.control_period_s = 1.0 / control_hz
+        if not math.isclose(self.control_period_s, CONTROL_PERIOD_S, rel_tol=1e-6):
+            log.warning("policy: control at %.3g Hz, but the policy was trained at %.3g Hz", control_hz,
                         1.0 / CONTROL_PERIOD_S)
         runner = load_runner(settings.policy, settings.torch_threads)
-        log.info("policy: using %s, detector %s, camera timeout %.2f s", runner.name, settings.detector,
-                 self._camera_timeout_s)
+        log.info("policy: using %s, detector %s, %g Hz control (%s-triggered), camera timeout %.2f s", runner.name,
+                 settings.detector, 1.0 / self.control_period_s, settings.trigger, self._camera_timeout_s)
         self.core = PolicyCore(runner, make_detector(settings), settings.target_classes, settings.min_score)
         self._cmd = ctx.publisher(CMD_POLICY)
         self._target = ctx.publisher(TARGET) if settings.publish_target else None
@@ -407,6 +451,15 @@ class PolicyServiceNode(Node):
     def step(self, ctx: NodeContext) -> None:
         core = self.core
         assert core is not None, "setup() first"
+        now_s = time.monotonic()
+        newest_at = self.frames.newest_colour_arrival()
+        if self.settings.trigger == "frame" and not control_due(
+            now_s, self._last_step_s, self._last_frame_at_s, newest_at, self.control_period_s
+        ):
+            return
+        self._last_step_s = now_s
+        if newest_at is not None:
+            self._last_frame_at_s = newest_at  # used or not (stale, unpaired): it must not trigger again
         self.counts["ticks"] += 1
         with self._episode_lock:
             reset, self._reset_pending = self._reset_pending, False
@@ -414,7 +467,7 @@ class PolicyServiceNode(Node):
             core.reset()
             self.counts["episode_resets"] += 1
         tick_ns = time.time_ns()
-        pair = self.frames.newest_pair(time.monotonic(), self._camera_timeout_s, self.settings.pair_tolerance_s)
+        pair = self.frames.newest_pair(now_s, self._camera_timeout_s, self.settings.pair_tolerance_s)
         if isinstance(pair, str):
             self._skip(pair, f"no command: camera frames {pair}")
             return

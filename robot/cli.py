@@ -407,6 +407,25 @@ def bench_policy_cmd(
         json_path.write_text(json.dumps(result, indent=2))
 
 
+@bench_app.command("safety")
+def bench_safety_cmd(
+    trials: Annotated[int, typer.Option(help="Collision trials through real processes.")] = 200,
+    kill_trials: Annotated[int, typer.Option(help="Policy-kill trials.")] = 10,
+    approaches: Annotated[int, typer.Option(help="Simulated approaches for the 15 cm estimator's error.")] = 100,
+    json_path: Annotated[Path | None, typer.Option("--json")] = None,
+) -> None:
+    """Range-to-zero and policy-kill-to-zero latency at the base (real processes), and the success estimator's error."""
+    from safety.bench import bench_safety_latency
+    from safety.estimator_eval import evaluate_success_estimator
+
+    estimator = evaluate_success_estimator(approaches)
+    console.print({"success_estimator_vs_ground_truth": estimator})
+    latency = bench_safety_latency(trials=trials, kill_trials=kill_trials)
+    console.print({"latency": latency})
+    if json_path:
+        json_path.write_text(json.dumps({"estimator": estimator, "latency": latency}, indent=2, default=str))
+
+
 @bench_app.command("detection")
 def bench_detection_cmd(
     quick: Annotated[bool, typer.Option(help="The small frame set (seconds instead of a minute).")] = False,

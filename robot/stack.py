@@ -36,6 +36,10 @@ SUPERVISOR_OUTCOMES = {
     "fault": "fault",
 }
 ROBOT = "sim"
+WORLD_OUTCOMES = {"success": "success", "collision_obstacle": "collision", "collision_wall": "collision",
+                  "timeout": "timeout"}
+WORLD_GRACE_S = 1.5
+"""How long after the world's ground-truth outcome the supervisor may still decide the episode."""
 
 
 class NodeDied(RuntimeError):
@@ -182,9 +186,18 @@ class Stack:
             subscribe(self.session, topics.SAFETY_STATE, ROBOT, on_state),
             subscribe(self.session, topics.SIM_TRUTH, ROBOT, on_truth),
         ]
+        proposals: list[float] = []
+        subs.append(subscribe(self.session, topics.CMD_POLICY, ROBOT, lambda _msg: proposals.append(time.monotonic())))
         requests = TypedPublisher(self.session, topics.EPISODE_REQUEST, ROBOT)
         records: list[EpisodeRecord] = []
         try:
+            # Start only once the policy is proposing commands: until then the supervisor would rightly fault.
+            ready_by = time.monotonic() + 90.0
+            while not proposals:
+                self.check_alive()
+                if time.monotonic() > ready_by:
+                    raise NodeDied(f"the policy service published no command within 90 s (logs in {self.log_dir})")
+                time.sleep(0.1)
             for index in range(episodes):
                 episode_number = index + 1
                 episode_seed = seed + index
@@ -205,23 +218,33 @@ class Stack:
                     requests.put(start)
                     time.sleep(0.25)
                 began = time.monotonic()
+                world_seen: float | None = None
                 while True:
                     self.check_alive()
                     with watch.lock:
                         state = watch.state
                         world_end = watch.world_end
                     terminal = state is not None and state.state in SUPERVISOR_OUTCOMES
-                    if terminal or time.monotonic() - began > episode_timeout_s:
+                    if world_end is not None and world_seen is None:
+                        world_seen = time.monotonic()
+                    # The world stops the robot at its ground-truth outcome; the supervisor gets a grace
+                    # period to reach its own verdict from the sensors (a side hit it cannot see, it never will).
+                    grace_over = world_seen is not None and time.monotonic() - world_seen > WORLD_GRACE_S
+                    if terminal or grace_over or time.monotonic() - began > episode_timeout_s:
                         break
                     time.sleep(0.02)
-                # Let the world's own verdict arrive if it is about to, then end the episode.
-                time.sleep(0.2)
+                time.sleep(0.1)
                 with watch.lock:
                     world_end = watch.world_end
                     clearance, elapsed = watch.min_clearance, watch.elapsed_s
                 requests.put(Episode(event="end", episode=episode_number, seed=episode_seed, scenario=self.scenario,
                                      outcome="aborted"))
-                outcome = SUPERVISOR_OUTCOMES.get(state.state, "timeout") if state is not None else "timeout"
+                if state is not None and state.state in SUPERVISOR_OUTCOMES:
+                    outcome = SUPERVISOR_OUTCOMES[state.state]
+                elif world_end is not None and world_end.outcome:
+                    outcome = WORLD_OUTCOMES.get(world_end.outcome, world_end.outcome) + " (world)"
+                else:
+                    outcome = "timeout"
                 record = EpisodeRecord(
                     index=index, seed=episode_seed, outcome=outcome,
                     world_outcome=world_end.outcome if world_end else None, time_s=elapsed,
@@ -249,10 +272,10 @@ def summarise_stack(records: list[EpisodeRecord], scenario: str, policy: str, se
     from policy.evaluation import wilson_interval
 
     n = len(records)
-    succ = sum(r.outcome == "success" for r in records)
-    coll = sum(r.outcome == "collision" for r in records)
+    succ = sum(r.outcome.startswith("success") for r in records)
+    coll = sum(r.outcome.startswith("collision") for r in records)
     other = n - succ - coll
-    times = [r.time_s for r in records if r.outcome == "success"]
+    times = [r.time_s for r in records if r.outcome.startswith("success")]
     return {
         "scenario": scenario, "policy": policy, "seed": seed, "episodes": n,
         "success_rate": succ / n if n else 0.0, "success_ci95": wilson_interval(succ, n),

@@ -298,6 +298,10 @@ class SafetyNode(Node):
             self._wake.set()
 
     def _on_episode(self, message: Episode) -> None:
+        if message.event == "end" and message.outcome not in (None, "aborted"):
+            # The world's ground truth ended the episode: the supervisor keeps its own judgement (its
+            # outcome is the robot's authority) until the next start resets it; only an abort resets now.
+            return
         self.inbox.put("episode", (message.event, message.episode))
 
     # -- the tick (loop thread, or the urgent thread) ------------------------------------------------------

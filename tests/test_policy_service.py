@@ -7,6 +7,7 @@ node runs as `python -m robot.runtime policy` against a router on a random loopb
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -29,6 +30,7 @@ from policy.service import (
     PolicyCore,
     PolicyServiceNode,
     ScriptedRunner,
+    control_due,
     load_runner,
     parse_options,
     target_reading,
@@ -151,6 +153,7 @@ def test_frame_buffer_pairs_by_stamp_and_judges_freshness() -> None:
         buffer.put_depth(Image.from_array(depth, "z16", stamp_ns=1_000_000_000 + k * 33_000_000, seq=k))
     buffer.put_colour(Image.from_array(pixels, "rgb8", stamp_ns=1_000_000_000 + 34_000_000, seq=9))
     colour, paired = buffer.newest_pair(clock.now, 0.3, 0.02)
+    assert buffer.newest_colour_arrival() == clock.now
     assert colour.seq == 9 and paired.seq == 1, "the depth frame nearest the colour frame in capture time"
     assert buffer.newest_pair(clock.now, 0.3, 0.0005) == "unpaired"
     clock.now += 0.31
@@ -159,9 +162,35 @@ def test_frame_buffer_pairs_by_stamp_and_judges_freshness() -> None:
     assert buffer.newest_pair(clock.now, 0.3, 0.02) == "stale", "fresh colour, stale depth"
 
 
+def frame_steps(frame_times: list[float], period: float = 0.1, poll: float = 0.01) -> list[int]:
+    """Which frames start a control step when the loop polls every `poll` seconds."""
+    last_step, last_frame_at, steps, arrived = -math.inf, -math.inf, [], -1
+    for tick in range(round(frame_times[-1] / poll) + 2):  # ends before a late step could fire
+        now = tick * poll
+        while arrived + 1 < len(frame_times) and frame_times[arrived + 1] <= now:
+            arrived += 1
+        newest = frame_times[arrived] if arrived >= 0 else None
+        if control_due(now, last_step, last_frame_at, newest, period):
+            last_step, last_frame_at = now, -math.inf if newest is None else newest
+            steps.append(arrived)
+    return steps
+
+
+def test_frame_triggered_control_steps() -> None:
+    assert frame_steps([k / 30 for k in range(31)]) == list(range(0, 31, 3)), "30 Hz: every third frame"
+    assert frame_steps([k / 20 for k in range(21)]) == list(range(0, 21, 2)), "20 Hz: every other"
+    jitter = np.random.default_rng(1).uniform(0.0, 0.016, 21)
+    jitter[0] = 0.0
+    assert frame_steps(list(np.arange(21) / 10 + jitter)) == list(range(21)), "10 Hz with 16 ms jitter: each"
+    # No new frame: a step anyway after 1.5 periods (it reuses the frame, or reports it stale).
+    assert not control_due(0.14, 0.0, 0.0, 0.0, 0.1) and control_due(0.151, 0.0, 0.0, 0.0, 0.1)
+    assert control_due(0.0, -math.inf, -math.inf, None, 0.1), "the first step at once"
+
+
 def test_options_and_policy_choice(tmp_path: Path) -> None:
     assert parse_options({}).policy == "auto"
-    for bad in ({"detector": "magic"}, {"detector": "yolo"}, {"camera_timeout_s": 0.0}, {"polcy": "x"}):
+    for bad in ({"detector": "magic"}, {"detector": "yolo"}, {"camera_timeout_s": 0.0}, {"polcy": "x"},
+                {"trigger": "sometimes"}, {"poll_hz": 0.0}):
         with pytest.raises(ValueError):
             parse_options(bad)
     assert load_runner("auto", shipped=tmp_path / "absent.pt").name == "scripted"
@@ -327,7 +356,9 @@ def test_node_publishes_commands_at_the_control_rate(
         latencies = np.array([d.values["latency_ms"] for d in with_target])
         p50, p99 = np.percentile(latencies, (50, 99))
         print(f"\nframe stamp -> cmd/policy publish: p50 {p50:.1f} ms, p99 {p99:.1f} ms over {len(latencies)} ticks;"
-              f" compute p50 {np.median([d.values['compute_ms'] for d in with_target]):.1f} ms")
+              f" of which transport {np.median([d.values['transport_ms'] for d in with_target]):.1f} ms,"
+              f" waiting {np.median([d.values['frame_age_ms'] - d.values['transport_ms'] for d in with_target]):.1f} ms,"
+              f" compute {np.median([d.values['compute_ms'] for d in with_target]):.1f} ms (medians)")
         assert p50 < 80.0, latencies  # frame age (up to one 50 ms camera period) + a few ms of compute
 
         # An episode start resets the histories (the first row of the new episode pairs with no action).
