@@ -338,25 +338,43 @@ class FrameBuffer:
         with self._lock:
             self._depth.append((image, self._monotonic()))
 
-    def newest_colour_arrival(self) -> float | None:
-        """When the newest colour frame arrived (monotonic), or None before the first."""
-        with self._lock:
-            return self._colour[-1][1] if self._colour else None
+    def _newest_complete(self, tolerance_s: float) -> tuple[Image, float, Image, float] | None:
+        """The newest colour frame that has a depth frame within `tolerance_s` of it in capture time.
 
-    def newest_pair(self, now_s: float, max_age_s: float, tolerance_s: float) -> tuple[Image, Image] | str:
-        """The newest colour frame and the depth frame nearest it in capture time, or why there is none."""
+        Colour and depth of one capture arrive one after the other: until the second is in, the newest
+        complete pair is the previous capture's, not the new colour with the old depth.
+        """
         with self._lock:
             colours, depths = list(self._colour), list(self._depth)
-        if not colours or not depths:
+        tolerance_ns = tolerance_s * 1e9
+        for colour, colour_at in reversed(colours):
+            if not depths:
+                break
+            depth, depth_at = min(depths, key=lambda item: abs(item[0].stamp_ns - colour.stamp_ns))
+            if abs(depth.stamp_ns - colour.stamp_ns) <= tolerance_ns:
+                return colour, colour_at, depth, depth_at
+        return None
+
+    def newest_pair_arrival(self, tolerance_s: float) -> float | None:
+        """When the newest complete pair became complete (the later arrival; monotonic), or None."""
+        pair = self._newest_complete(tolerance_s)
+        return None if pair is None else max(pair[1], pair[3])
+
+    def newest_pair(self, now_s: float, max_age_s: float, tolerance_s: float) -> tuple[Image, Image] | str:
+        """The newest complete (colour, depth) pair, or why there is none: missing, stale or unpaired."""
+        with self._lock:
+            newest_colour = self._colour[-1][1] if self._colour else None
+            newest_depth = self._depth[-1][1] if self._depth else None
+        if newest_colour is None or newest_depth is None:
             return "missing"
-        colour, colour_at = colours[-1]
-        if now_s - colour_at > max_age_s or now_s - depths[-1][1] > max_age_s:
+        if now_s - newest_colour > max_age_s or now_s - newest_depth > max_age_s:
             return "stale"
-        depth, depth_at = min(depths, key=lambda item: abs(item[0].stamp_ns - colour.stamp_ns))
-        if now_s - depth_at > max_age_s:
-            return "stale"
-        if abs(depth.stamp_ns - colour.stamp_ns) > tolerance_s * 1e9:
+        pair = self._newest_complete(tolerance_s)
+        if pair is None:
             return "unpaired"
+        colour, colour_at, depth, depth_at = pair
+        if now_s - colour_at > max_age_s or now_s - depth_at > max_age_s:
+            return "stale"
         return colour, depth
 
 
@@ -452,14 +470,14 @@ class PolicyServiceNode(Node):
         core = self.core
         assert core is not None, "setup() first"
         now_s = time.monotonic()
-        newest_at = self.frames.newest_colour_arrival()
+        newest_at = self.frames.newest_pair_arrival(self.settings.pair_tolerance_s)
         if self.settings.trigger == "frame" and not control_due(
             now_s, self._last_step_s, self._last_frame_at_s, newest_at, self.control_period_s
         ):
             return
         self._last_step_s = now_s
         if newest_at is not None:
-            self._last_frame_at_s = newest_at  # used or not (stale, unpaired): it must not trigger again
+            self._last_frame_at_s = newest_at  # used or not (stale): it must not trigger again
         self.counts["ticks"] += 1
         with self._episode_lock:
             reset, self._reset_pending = self._reset_pending, False

@@ -148,17 +148,27 @@ def test_frame_buffer_pairs_by_stamp_and_judges_freshness() -> None:
     buffer = FrameBuffer(keep=3, monotonic=clock)
     pixels = np.zeros((2, 2, 3), np.uint8)
     depth = np.zeros((2, 2), np.uint16)
-    assert buffer.newest_pair(clock.now, 0.3, 0.02) == "missing"
+    ms = 1_000_000
+    assert buffer.newest_pair(clock.now, 0.3, 0.02) == "missing" and buffer.newest_pair_arrival(0.02) is None
     for k in range(3):
-        buffer.put_depth(Image.from_array(depth, "z16", stamp_ns=1_000_000_000 + k * 33_000_000, seq=k))
-    buffer.put_colour(Image.from_array(pixels, "rgb8", stamp_ns=1_000_000_000 + 34_000_000, seq=9))
+        buffer.put_depth(Image.from_array(depth, "z16", stamp_ns=10**9 + k * 33 * ms, seq=k))
+    buffer.put_colour(Image.from_array(pixels, "rgb8", stamp_ns=10**9 + 34 * ms, seq=9))
     colour, paired = buffer.newest_pair(clock.now, 0.3, 0.02)
-    assert buffer.newest_colour_arrival() == clock.now
     assert colour.seq == 9 and paired.seq == 1, "the depth frame nearest the colour frame in capture time"
+    assert buffer.newest_pair_arrival(0.02) == clock.now
     assert buffer.newest_pair(clock.now, 0.3, 0.0005) == "unpaired"
+    # A new colour frame whose depth is still on its way: the newest *complete* pair is the previous one.
+    clock.now += 0.05
+    buffer.put_colour(Image.from_array(pixels, "rgb8", stamp_ns=10**9 + 100 * ms, seq=10))
+    colour, paired = buffer.newest_pair(clock.now, 0.3, 0.02)
+    assert colour.seq == 9 and paired.seq == 1 and buffer.newest_pair_arrival(0.02) == clock.now - 0.05
+    clock.now += 0.01
+    buffer.put_depth(Image.from_array(depth, "z16", stamp_ns=10**9 + 100 * ms, seq=3))
+    colour, paired = buffer.newest_pair(clock.now, 0.3, 0.02)
+    assert colour.seq == 10 and paired.seq == 3 and buffer.newest_pair_arrival(0.02) == clock.now
     clock.now += 0.31
     assert buffer.newest_pair(clock.now, 0.3, 0.02) == "stale"
-    buffer.put_colour(Image.from_array(pixels, "rgb8", stamp_ns=1_000_000_000 + 66_000_000, seq=10))
+    buffer.put_colour(Image.from_array(pixels, "rgb8", stamp_ns=10**9 + 133 * ms, seq=11))
     assert buffer.newest_pair(clock.now, 0.3, 0.02) == "stale", "fresh colour, stale depth"
 
 
