@@ -16,6 +16,7 @@
 # A unit you masked (say the dashboard, run on the laptop instead) stays masked.
 # --root DIR writes below DIR and leaves users, systemd and udev alone (for tests and image builds).
 set -euo pipefail
+umask 022  # the venv and config must be readable by the sanav user whatever root's umask is
 
 src="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 root=""

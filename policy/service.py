@@ -2,12 +2,13 @@
 
 Data flow per control step (10 Hz, `robot.platform.CONTROL_PERIOD_S`, the period the policy was trained at):
 
-1. take the newest colour frame and the depth frame closest to it in time (the subscriber callbacks only
-   store the latest few frames; nothing is queued, so a slow step never works through a backlog). By
-   default a step starts on the first new frame once a period has passed (`trigger = "frame"`, polled at
-   100 Hz): on a fixed 10 Hz tick a 10 Hz camera out of phase with the loop would make every frame wait up
-   to a period (measured in the sim stack: 94 ms from frame stamp to step); `trigger = "rate"` is that
-   fixed tick;
+1. take the newest complete colour+depth pair (matched by capture stamp; the subscriber callbacks only
+   store the latest few frames, nothing is queued, so a slow step never works through a backlog). By
+   default a step starts as soon as a new pair is complete once (most of) a period has passed
+   (`trigger = "frame"`; the loop polls at 100 Hz, so runtime "overruns" there are skipped polls, not late
+   steps). On a fixed 10 Hz tick (`trigger = "rate"`) a 10 Hz camera out of phase with the loop makes every
+   frame wait for the tick: measured in the sim stack, frame stamp -> command p50 99 ms with the fixed
+   tick (about 55 ms of it waiting), 64 ms frame-triggered (4 ms waiting; the rest is the world's render);
 2. detect the target in the colour frame (`policy.detection`), read its depth from the depth frame aligned
    to colour (`target_depth_from_box`, the box mapped into the depth frame's pixels);
 3. build the observation as the simulator does (`policy.observation_builder`): depth pooled to the
@@ -17,8 +18,8 @@ Data flow per control step (10 Hz, `robot.platform.CONTROL_PERIOD_S`, the period
    uses) and `debug/policy` (detection, target depth, SAN attention, timings, counters).
 
 Missing, stale (older than `timeouts.camera_s` at this node's clock) or unusable frames -> no command and
-no target this tick, only a debug message saying why; the supervisor's stale-policy timeout then stops the
-robot. Every such tick is counted. An `episode` start resets the histories, as `env.reset()` does.
+no target this step, only a debug message saying why; the supervisor's stale-policy timeout then stops the
+robot. Every such step is counted. An `episode` start resets the histories, as `env.reset()` does.
 
 The policy is the shipped learned one (`policy/shipped/san_td3.pt`) when present, else the scripted
 baseline; `[nodes.policy] policy = "scripted" | "auto" | "PATH.pt"` chooses, `$SANAV_POLICY` overrides it.

@@ -112,8 +112,29 @@ def router_config(listen: str = DEFAULT_ROUTER_ENDPOINT) -> zenoh.Config:
     return config
 
 
+ZENOH_CONFIG_ENV = "SANAV_ZENOH_CONFIG"
+"""A deployment's own client config (TLS + the node's certificate, see deploy/zenoh); it replaces the loopback
+tcp default, so the router endpoint then comes from that file."""
+
+
+def deployed_client_config(path: str, *, connect_timeout_s: float) -> zenoh.Config:
+    """The client config from a deployment file, with discovery forced off and the profile's timeout."""
+    config = zenoh.Config.from_file(path)
+    config.insert_json5("mode", json.dumps("client"))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("connect/timeout_ms", json.dumps(max(0, round(connect_timeout_s * 1000))))
+    return config
+
+
 def open_client(router: str = DEFAULT_ROUTER_ENDPOINT, *, connect_timeout_s: float = 10.0) -> zenoh.Session:
-    """Open a node's session: a client of the router at `router` (raises `zenoh.ZError` if unreachable)."""
+    """Open a node's session: a client of the router at `router` (raises `zenoh.ZError` if unreachable).
+
+    With `$SANAV_ZENOH_CONFIG` set (the systemd units set it), the deployment's TLS client config is used.
+    """
+    deployed = os.environ.get(ZENOH_CONFIG_ENV)
+    if deployed:
+        return zenoh.open(deployed_client_config(deployed, connect_timeout_s=connect_timeout_s))
     return zenoh.open(client_config(router, connect_timeout_s=connect_timeout_s))
 
 

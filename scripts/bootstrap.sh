@@ -6,8 +6,8 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${SANAV_VENV:-$root/.venv}"
 
 # MuJoCo's EGL rendering needs libegl1 + libgl1-mesa-dri; pyrealsense2 needs libusb-1.0-0;
-# systemd-analyze (deployment tests) comes with systemd.
-debs=(libegl1 libgl1-mesa-dri libusb-1.0-0)
+# systemd-analyze (deployment tests) comes with systemd; the deployment's certificates use openssl.
+debs=(libegl1 libgl1-mesa-dri libusb-1.0-0 systemd openssl)
 missing=()
 for pkg in "${debs[@]}"; do
   dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun as rr
 import zenoh
 from rerun.chunk import RrdReader
 
@@ -138,8 +139,12 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Counter[str], se
     options = DashboardOptions(record=str(path), image_hz=10.0, depth_hz=5.0, trajectory_hz=2.0)
     rec, viewer = open_recording(options, recording_id="test-run")
     assert viewer is None
-    logger = DashboardLogger(rec, options)
-    synthetic_run(logger)
+    rr.set_strict_mode(True)  # a log call rerun cannot use raises instead of warning
+    try:
+        logger = DashboardLogger(rec, options)
+        synthetic_run(logger)
+    finally:
+        rr.set_strict_mode(False)
     rec.flush()
     rec.disconnect()
     rows, static = read_rows(path)

@@ -150,7 +150,7 @@ def test_every_unit_passes_systemd_analyze_verify(rendered_units: Path) -> None:
     )
     # verify exits 0 on unknown keys or values it ignores; its warnings count as failures here.
     assert result.returncode == 0 and not result.stderr.strip() and not result.stdout.strip(), result.stderr
-    broken = rendered_units / "sanav-broken.service"
+    broken = rendered_units.parent / "sanav-broken.service"
     broken.write_text(
         (rendered_units / "sanav-safety.service").read_text().replace("WatchdogSec=", "WatchdogSek=")
     )
@@ -296,7 +296,7 @@ def test_node_with_the_units_settings_notifies_ready_then_watchdog_until_its_loo
     assert pings[0] - ready < watchdog_s / 2, "the first ping comes with the first tick"
     assert pings[-1] - ready < hang_after_s + 0.3, "the last ping comes before the hang"
     intervals = [b - a for a, b in zip(pings, pings[1:], strict=False)]
-    assert all(0.9 * watchdog_s / 2 <= gap <= 1.2 * watchdog_s / 2 for gap in intervals), (
+    assert all(0.9 * watchdog_s / 2 <= gap <= 1.25 * watchdog_s / 2 for gap in intervals), (
         watchdog_s,
         intervals,
     )

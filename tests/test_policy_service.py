@@ -421,7 +421,7 @@ def test_node_survives_garbage_frames(tmp_path: Path, router: str, session: zeno
         # Colour and depth from different captures are not one observation.
         for _ in range(5):
             colour, depth = frames.images(time.time_ns())
-            depth.stamp_ns -= 200_000_000
+            depth.stamp_ns -= 1_000_000_000  # older than any colour frame the node still holds
             colour_pub.put(colour)
             depth_pub.put(depth)
             time.sleep(0.1)
