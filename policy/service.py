@@ -7,8 +7,9 @@ Data flow per control step (10 Hz, `robot.platform.CONTROL_PERIOD_S`, the period
    default a step starts as soon as a new pair is complete once (most of) a period has passed
    (`trigger = "frame"`; the loop polls at 100 Hz, so runtime "overruns" there are skipped polls, not late
    steps). On a fixed 10 Hz tick (`trigger = "rate"`) a 10 Hz camera out of phase with the loop makes every
-   frame wait for the tick: measured in the sim stack, frame stamp -> command p50 99 ms with the fixed
-   tick (about 55 ms of it waiting), 64 ms frame-triggered (4 ms waiting; the rest is the world's render);
+   frame wait for the tick. Measured against the sim world node (static4, 10 Hz camera, 2 loaded cores),
+   frame stamp -> command p50 136-148 ms on the fixed tick (62-94 ms of it waiting, by the phase), 41-46 ms
+   frame-triggered (6 ms waiting; most of the rest is the world's render and transport, ~30 ms);
 2. detect the target in the colour frame (`policy.detection`), read its depth from the depth frame aligned
    to colour (`target_depth_from_box`, the box mapped into the depth frame's pixels);
 3. build the observation as the simulator does (`policy.observation_builder`): depth pooled to the
@@ -421,7 +422,7 @@ class PolicyServiceNode(Node):
         self._last_frame_at_s = -math.inf
         self.frames = FrameBuffer()
         self.core: PolicyCore | None = None
-        self.counts: dict[str, int] = {"ticks": 0, "published": 0, "reused_frames": 0, "episode_resets": 0,
+        self.counts: dict[str, int] = {"steps": 0, "published": 0, "reused_frames": 0, "episode_resets": 0,
                                        **{f"skipped_{reason}": 0 for reason in SKIP_REASONS}}
         self.latencies_ms: deque[float] = deque(maxlen=self.settings.latency_window)
         self._episode_lock = threading.Lock()
@@ -479,7 +480,7 @@ class PolicyServiceNode(Node):
         self._last_step_s = now_s
         if newest_at is not None:
             self._last_frame_at_s = newest_at  # used or not (stale): it must not trigger again
-        self.counts["ticks"] += 1
+        self.counts["steps"] += 1
         with self._episode_lock:
             reset, self._reset_pending = self._reset_pending, False
         if reset:
@@ -524,7 +525,7 @@ class PolicyServiceNode(Node):
             if exc is not None:
                 log.error("policy: %s", text, exc_info=exc)
             else:
-                log.warning("policy: %s (further ticks like this are only counted)", text)
+                log.warning("policy: %s (further steps like this are only counted)", text)
         if self._debug is not None:
             self._debug.put(PolicyDebug(frame_id="policy", values=self._counter_values(), text=text[:1000]))
 
