@@ -165,6 +165,7 @@ class Stack:
             with watch.lock:
                 if msg.event == "start":
                     watch.started = msg.episode
+                    watch.world_end = None
                 elif msg.event == "end" and msg.episode == watch.started:
                     watch.world_end = msg
 
@@ -223,7 +224,7 @@ class Stack:
                     self.check_alive()
                     with watch.lock:
                         state = watch.state
-                        world_end = watch.world_end
+                        world_end = watch.world_end if watch.started == episode_number else None
                     terminal = state is not None and state.state in SUPERVISOR_OUTCOMES
                     if world_end is not None and world_seen is None:
                         world_seen = time.monotonic()
@@ -235,7 +236,7 @@ class Stack:
                     time.sleep(0.02)
                 time.sleep(0.1)
                 with watch.lock:
-                    world_end = watch.world_end
+                    world_end = watch.world_end if watch.started == episode_number else None
                     clearance, elapsed = watch.min_clearance, watch.elapsed_s
                 requests.put(Episode(event="end", episode=episode_number, seed=episode_seed, scenario=self.scenario,
                                      outcome="aborted"))
