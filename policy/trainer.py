@@ -197,6 +197,8 @@ class Trainer:
                 last_checkpoint = self.state.env_steps
             bar.update(1)
         bar.close()
+        if self.state.episodes:
+            self._evaluate()  # the last policy competes for best_policy.pt too
         self.buffer.end_episode()
         self.state.wall_clock_s = base_clock + time.monotonic() - start
         self.save(with_buffer=cfg.save_buffer)

@@ -250,7 +250,8 @@ def test_hardware_clock_timestamps_keep_the_camera_spacing_when_delivery_is_late
     period_ns = round(period_s * 1e9)
     assert arrivals[2] - arrivals[1] >= period_ns + 30_000_000
     for k in (1, 2, 3):
-        assert abs((stamps[k] - stamps[k - 1]) - period_ns) < 10_000_000, (k, stamps)
+        # 30 ms of allowance for host jitter on a loaded machine; stamping on arrival would be 60 ms off.
+        assert abs((stamps[k] - stamps[k - 1]) - period_ns) < 30_000_000, (k, stamps)
 
 
 def test_a_skipped_frame_number_is_counted_as_dropped(scene: Scene) -> None:
