@@ -17,7 +17,19 @@ app.add_typer(bench_app, name="bench")
 console = Console()
 err_console = Console(stderr=True)
 
-DEFAULT_POLICY = "scripted"
+def _default_policy() -> str:
+    """The shipped SAN-TD3 policy when it is there, else the scripted baseline."""
+    from policy.checkpoint import SHIPPED_POLICY
+
+    return str(SHIPPED_POLICY) if SHIPPED_POLICY.is_file() else "scripted"
+
+
+DEFAULT_POLICY = "shipped"
+"""'shipped' resolves to policy/shipped/san_td3.pt (or the scripted baseline if it is absent)."""
+
+
+def _resolve_policy(policy: str) -> str:
+    return _default_policy() if policy in ("shipped", "auto") else policy
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -97,7 +109,8 @@ def sim(
     _scenario_or_exit(scenario)
     if viewer not in ("none", "web"):
         _fail(f"--viewer {viewer!r}: expected none or web")
-    if policy not in (None, "scripted", "auto") and not Path(policy).is_file():
+    policy = _resolve_policy(policy or "shipped")
+    if policy != "scripted" and not Path(policy).is_file():
         _fail(f"policy {policy}: no such checkpoint file")
     stack = Stack(scenario, policy, viewer=viewer, record=record, log_dir=log_dir)
     console.print(f"sanav sim: {scenario}, {episodes} episodes from seed {seed}; node logs in {stack.log_dir}")
@@ -124,7 +137,7 @@ def sim(
     finally:
         stack.stop()
     if records:
-        summary = summarise_stack(records, scenario, policy or "shipped", seed)
+        summary = summarise_stack(records, scenario, policy, seed)
         lo, hi = summary["success_ci95"]
         console.print(
             f"summary: success {summary['success_rate']:.3f} [{lo:.3f}, {hi:.3f}], collision "
@@ -140,7 +153,7 @@ def eval_cmd(
     scenario: Annotated[str, typer.Option(help="Built-in scenario name or a TOML file.")] = "dynamic8",
     episodes: Annotated[int, typer.Option(min=1, help="Episodes; episode i uses seed + i.")] = 200,
     seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
-    policy: Annotated[str, typer.Option(help="'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
+    policy: Annotated[str, typer.Option(help="'shipped', 'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the summary as JSON here.")] = None,
     plot: Annotated[Path | None, typer.Option(help="Write a trajectory plot (PNG) of the first episodes.")] = None,
     plot_episodes: Annotated[int, typer.Option(help="Episodes drawn in the plot.")] = 8,
@@ -156,6 +169,7 @@ def eval_cmd(
     from sim.world import WorldConfig
 
     _scenario_or_exit(scenario)
+    policy = _resolve_policy(policy)
     if policy != "scripted":
         from policy.checkpoint import CheckpointError, load_agent
 
@@ -193,7 +207,7 @@ PAPER_SCENARIOS = ["static4", "dynamic4", "dynamic8", "dynamic12", "crossing4", 
 
 @app.command("eval-all")
 def eval_all(
-    policy: Annotated[str, typer.Option(help="'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
+    policy: Annotated[str, typer.Option(help="'shipped', 'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
     episodes: Annotated[int, typer.Option(min=1)] = 200,
     seed: Annotated[int, typer.Option()] = 0,
     out: Annotated[Path | None, typer.Option(help="Folder for one JSON per scenario and table.md.")] = None,
@@ -206,6 +220,7 @@ def eval_all(
     from policy.evaluation import evaluate, summarise, write_json
 
     names = scenario or PAPER_SCENARIOS
+    policy = _resolve_policy(policy)
     rows = ["| scenario | success [95% CI] | collision (obstacle / wall) | timeout | mean time (s) | SPL | episodes |",
             "|---|---|---|---|---|---|---|"]
     for name in names:
