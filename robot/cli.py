@@ -113,7 +113,8 @@ def sim(
     if policy != "scripted" and not Path(policy).is_file():
         _fail(f"policy {policy}: no such checkpoint file")
     stack = Stack(scenario, policy, viewer=viewer, record=record, log_dir=log_dir)
-    console.print(f"sanav sim: {scenario}, {episodes} episodes from seed {seed}; node logs in {stack.log_dir}")
+    console.print(f"sanav sim: {scenario}, {episodes} episodes from seed {seed}; router {stack.router}; "
+                  f"node logs in {stack.log_dir}", highlight=False, soft_wrap=True)
 
     def report(r) -> None:
         world = f" (world: {r.world_outcome})" if r.world_outcome and r.world_outcome != "aborted" else ""

@@ -36,6 +36,7 @@ def test_eval_cli_writes_json_and_plot(tmp_path):
     out, plot = tmp_path / "r.json", tmp_path / "t.png"
     proc = subprocess.run(
         [sys.executable, "-m", "robot.cli", "eval", "--scenario", "static4", "--episodes", "3", "--workers", "1",
+         "--policy", "scripted",
          "--json", str(out), "--plot", str(plot), "--plot-episodes", "2"],
         capture_output=True, text=True, timeout=300,
     )

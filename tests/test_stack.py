@@ -1,0 +1,83 @@
+"""`sanav sim`: the whole stack as real processes; it reports outcomes and leaves no process behind."""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+
+def _processes_using(endpoint: str) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if endpoint in cmdline:
+            found.append(int(entry.name))
+    return found
+
+
+def _start(tmp_path, *args):
+    return subprocess.Popen(
+        [sys.executable, "-m", "robot.cli", "sim", "--scenario", "easy_ahead", "--policy", "scripted",
+         "--log-dir", str(tmp_path / "logs"), *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+def _router_of(proc) -> str:
+    line = proc.stdout.readline()
+    match = re.search(r"router (tcp/127\.0\.0\.1:\d+)", line)
+    assert match, line
+    return match.group(1)
+
+
+@pytest.mark.slow
+def test_episodes_run_and_nothing_is_left_behind(tmp_path):
+    proc = _start(tmp_path, "--episodes", "2", "--json", str(tmp_path / "r.json"))
+    router = _router_of(proc)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert out.count("episode ") >= 2 and "summary: success" in out
+    assert (tmp_path / "r.json").is_file()
+    assert _processes_using(router) == []
+
+
+@pytest.mark.slow
+def test_a_dead_node_is_named_and_the_run_fails(tmp_path):
+    proc = _start(tmp_path, "--episodes", "50")
+    router = _router_of(proc)
+    deadline = time.monotonic() + 120
+    policy_pid = None
+    while time.monotonic() < deadline and policy_pid is None:
+        for pid in _processes_using(router):
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            if " node policy " in cmdline:
+                policy_pid = pid
+        time.sleep(0.5)
+    assert policy_pid is not None
+    time.sleep(5.0)  # let the first episode start
+    os.kill(policy_pid, signal.SIGKILL)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0
+    assert "node 'policy' exited" in err
+    assert _processes_using(router) == []
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_every_node(tmp_path):
+    proc = _start(tmp_path, "--episodes", "50")
+    router = _router_of(proc)
+    time.sleep(15.0)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    assert proc.returncode != 0
+    assert _processes_using(router) == []
