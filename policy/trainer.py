@@ -67,6 +67,8 @@ class TrainConfig:
     save_buffer: bool = True
     num_threads: int = 2
     cnn: str = "default"
+    init_from: str | None = None
+    """A san-td3/td3 policy file (e.g. a distilled student) whose encoder and actor start the training."""
     episode_timeout_s: float | None = None
     """Shorter episodes for quick experiments; None keeps the paper's 30 s (evaluation always uses 30 s)."""
 
@@ -119,6 +121,8 @@ class Trainer:
         self.env = CrowdNavEnv(scenario=config.scenario, limits=limits)
         self.eval_env = CrowdNavEnv(scenario=config.scenario)
         self.agent = make_agent(config, self.env.spec_obs)
+        if config.init_from and not resume:
+            self._init_from(config.init_from)
         self.buffer = ReplayBuffer(
             config.buffer_capacity, self.env.spec_obs, n_envs=1, n_step=config.n_step, gamma=config.gamma,
             shift_px=config.shift_px, seed=config.seed,
@@ -130,6 +134,17 @@ class Trainer:
         else:
             random.seed(config.seed)
             torch.manual_seed(config.seed)
+
+    def _init_from(self, path: str) -> None:
+        """Start from another policy's encoder and actor (targets too); the critics start fresh."""
+        from policy.checkpoint import load_agent
+
+        algo, source = load_agent(path, expect_network=self.agent.encoder.config)
+        if algo not in ("san-td3", "td3") or self.config.algo == "dqn-san":
+            raise ValueError(f"--init-from {path}: a {algo} policy cannot start a {self.config.algo} training")
+        for name in ("encoder", "actor"):
+            getattr(self.agent, name).load_state_dict(getattr(source, name).state_dict())
+            getattr(self.agent, f"{name}_target").load_state_dict(getattr(source, name).state_dict())
 
     # -- acting -------------------------------------------------------------------------------------------
     def _act(self, obs: dict[str, np.ndarray]) -> np.ndarray:

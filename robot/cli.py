@@ -271,6 +271,7 @@ def train(
     hours: Annotated[float | None, typer.Option(help="Stop cleanly after this wall-clock budget.")] = None,
     seed: Annotated[int | None, typer.Option()] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --run-dir.")] = False,
+    init_from: Annotated[Path | None, typer.Option(help="Start from this policy's encoder and actor.")] = None,
 ) -> None:
     """Train SAN-TD3 (or an ablation) with checkpoints, evaluation, a CSV log and a learning curve."""
     from policy.trainer import Trainer, load_train_config
@@ -278,13 +279,14 @@ def train(
     if config is not None and not config.is_file():
         _fail(f"train config {config}: no such file")
     try:
-        cfg = load_train_config(config, scenario=scenario, algo=algo, total_steps=steps, hours=hours, seed=seed)
+        cfg = load_train_config(config, scenario=scenario, algo=algo, total_steps=steps, hours=hours, seed=seed,
+                                init_from=str(init_from) if init_from else None)
     except (ValueError, TypeError) as exc:
         _fail(str(exc))
     _scenario_or_exit(cfg.scenario)
     try:
         trainer = Trainer(cfg, run_dir, resume=resume)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError) as exc:  # CheckpointError is a ValueError
         _fail(str(exc))
     result = trainer.run()
     console.print(result)

@@ -85,3 +85,19 @@ def test_config_file_unknown_key_is_refused(tmp_path):
     with pytest.raises(ValueError, match="algo 'ppo'"):
         load_train_config(path)
     assert dataclasses.asdict(load_train_config(None, seed=4))["seed"] == 4
+
+
+def test_init_from_a_policy_copies_encoder_and_actor(tmp_path):
+    from policy.checkpoint import load_agent, save_policy
+    from policy.trainer import make_agent
+    from sim.observation import ObservationSpec
+
+    source = make_agent(TrainConfig(seed=42), ObservationSpec())
+    path = tmp_path / "student.pt"
+    save_policy(path, "san-td3", source)
+    trainer = Trainer(_config(total_steps=10, init_from=str(path)), tmp_path / "run")
+    for name in ("encoder", "actor", "encoder_target", "actor_target"):
+        mine = getattr(trainer.agent, name).state_dict()
+        theirs = getattr(source, name.removesuffix("_target")).state_dict()
+        assert all(torch.equal(mine[k], theirs[k]) for k in mine), name
+    assert load_agent(path)[0] == "san-td3"
