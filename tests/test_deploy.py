@@ -619,3 +619,31 @@ def test_shell_scripts_parse() -> None:
         assert subprocess.run(["bash", "-n", str(script)], capture_output=True, timeout=10).returncode == 0, (
             script
         )
+
+
+def test_nodes_reach_the_tls_router_through_their_deployed_client_config(
+    tmp_path: Path, notify_socket: NotifySocket, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from robot.session import ZENOH_CONFIG_ENV, open_client
+
+    tls = tmp_path / "tls"
+    make_certs(tls, "router", "safety", "base")
+    with TlsRouter(DEPLOY / "zenoh" / "router.json5", tls, notify_socket, tmp_path / "router.log") as router:
+        got: list[bytes] = []
+        listener = zenoh.open(client_config(tmp_path, "base", router.endpoint, tls))
+        listener.declare_subscriber(f"sanav/{ROBOT}/cmd/safe", lambda sample: got.append(bytes(sample.payload)))
+        text = (DEPLOY / "zenoh" / "client.json5.in").read_text()
+        text = text.replace("@NODE@", "safety").replace("@TLS_DIR@", str(tls)).replace("@ROUTER@", router.endpoint)
+        deployed = tmp_path / "safety.json5"
+        deployed.write_text(text)
+        monkeypatch.setenv(ZENOH_CONFIG_ENV, str(deployed))
+        session = open_client(connect_timeout_s=5.0)  # the loopback tcp default would not reach a TLS router
+        try:
+            publisher = session.declare_publisher(f"sanav/{ROBOT}/cmd/safe")
+            wait_until(lambda: bool(publisher.matching_status.matching), 5.0)
+            for _ in range(5):
+                publisher.put(b"zero")
+            assert wait_until(lambda: len(got) == 5, 5.0), got
+        finally:
+            session.close()
+            listener.close()
