@@ -53,12 +53,39 @@ class EpisodeResult:
     target_xy: tuple[float, float] | None = None
 
 
+class TeacherController:
+    """The privileged teacher behind the Controller interface: it reads the env's true state, not the obs.
+
+    For evaluation only (it shows the ceiling the depth student is distilled from); never deployable.
+    """
+
+    name = "teacher"
+
+    def __init__(self) -> None:
+        self.env = None
+        self.teacher = None
+
+    def bind(self, env) -> None:
+        from policy.distill import teacher_for
+
+        if env is not self.env:
+            self.env, self.teacher = env, teacher_for(env)
+
+    def reset(self) -> None:
+        """Stateless planner."""
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return self.teacher.act(self.env.privileged_state())
+
+
 def make_controller(spec: str) -> Controller:
-    """'scripted' for the baseline, or a checkpoint path for a learned policy."""
+    """'scripted' for the baseline, 'teacher' for the privileged planner, or a checkpoint path."""
     if spec == "scripted":
         from policy.scripted import ScriptedController
 
         return ScriptedController()
+    if spec == "teacher":
+        return TeacherController()
     from policy.checkpoint import load_controller
 
     return load_controller(spec)
@@ -67,6 +94,8 @@ def make_controller(spec: str) -> Controller:
 def run_episode(env, controller: Controller, index: int, seed: int, record: bool = False) -> EpisodeResult:
     """One episode with env seed `seed`; records the trajectory when asked (for plots)."""
     obs, info = env.reset(seed=seed)
+    if hasattr(controller, "bind"):
+        controller.bind(env.unwrapped)
     controller.reset()
     trajectory = [tuple(info["robot_pose"][:2])] if record else None
     obstacles = [[tuple(p) for p in env.unwrapped.world.obstacle_xy]] if record else None

@@ -171,7 +171,7 @@ def eval_cmd(
 
     _scenario_or_exit(scenario)
     policy = _resolve_policy(policy)
-    if policy != "scripted":
+    if policy not in ("scripted", "teacher"):
         from policy.checkpoint import CheckpointError, load_agent
 
         if not Path(policy).is_file():
