@@ -68,6 +68,8 @@ class EpisodeRecord:
     time_s: float
     min_clearance_m: float
     supervisor_reason: str = ""
+    true_target_gap_m: float = math.inf
+    """The world's ground-truth gap to the target when the episode was decided."""
 
 
 @dataclass
@@ -80,6 +82,7 @@ class _Watch:
     state: SafetyState | None = None
     min_clearance: float = math.inf
     elapsed_s: float = 0.0
+    target_gap_m: float = math.inf
     truth_episode: int | None = None
 
 
@@ -115,7 +118,8 @@ class Stack:
     def start(self) -> None:
         self._spawn("router", ["-m", "robot.session", "--listen", self.router])
         wait_for_port(self.router, timeout_s=15.0)
-        env = {"SANAV_SIM_SCENARIO": self.scenario}
+        # The supervisor, not the world's ground truth, decides success, as on the robot.
+        env = {"SANAV_SIM_SCENARIO": self.scenario, "SANAV_SIM_SUPERVISOR_DECIDES_SUCCESS": "1"}
         if self.policy:
             env["SANAV_POLICY"] = self.policy
         self._node("sim_world", env)
@@ -181,6 +185,7 @@ class Stack:
                 if gaps:
                     watch.min_clearance = min(watch.min_clearance, min(gaps))
                 watch.elapsed_s = msg.elapsed_s
+                watch.target_gap_m = msg.target_gap_m
 
         subs = [
             subscribe(self.session, topics.EPISODE, ROBOT, on_episode_event),
@@ -237,7 +242,7 @@ class Stack:
                 time.sleep(0.1)
                 with watch.lock:
                     world_end = watch.world_end if watch.started == episode_number else None
-                    clearance, elapsed = watch.min_clearance, watch.elapsed_s
+                    clearance, elapsed, true_gap = watch.min_clearance, watch.elapsed_s, watch.target_gap_m
                 requests.put(Episode(event="end", episode=episode_number, seed=episode_seed, scenario=self.scenario,
                                      outcome="aborted"))
                 if state is not None and state.state in SUPERVISOR_OUTCOMES:
@@ -250,6 +255,7 @@ class Stack:
                     index=index, seed=episode_seed, outcome=outcome,
                     world_outcome=world_end.outcome if world_end else None, time_s=elapsed,
                     min_clearance_m=clearance, supervisor_reason=state.reason if state else "",
+                    true_target_gap_m=true_gap,
                 )
                 records.append(record)
                 if on_episode:
@@ -277,11 +283,13 @@ def summarise_stack(records: list[EpisodeRecord], scenario: str, policy: str, se
     coll = sum(r.outcome.startswith("collision") for r in records)
     other = n - succ - coll
     times = [r.time_s for r in records if r.outcome.startswith("success")]
+    gaps = [r.true_target_gap_m for r in records if r.outcome == "success"]
     return {
         "scenario": scenario, "policy": policy, "seed": seed, "episodes": n,
         "success_rate": succ / n if n else 0.0, "success_ci95": wilson_interval(succ, n),
         "collision_rate": coll / n if n else 0.0, "collision_ci95": wilson_interval(coll, n),
         "timeout_rate": other / n if n else 0.0, "timeout_ci95": wilson_interval(other, n),
         "mean_time_s": sum(times) / len(times) if times else None,
+        "true_target_gap_at_success_m": {"min": min(gaps), "max": max(gaps)} if gaps else None,
         "episodes_detail": [r.__dict__ for r in records],
     }

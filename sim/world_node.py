@@ -39,7 +39,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import msgspec
@@ -70,6 +70,7 @@ from robot.topics import (
     RANGE_FRONT,
     SIM_TRUTH,
 )
+from safety.rules import DEFAULT_LIMITS
 from sim.d435 import D435Config, apply_depth_model
 from sim.env import CrowdNavEnv
 from sim.layout import Layout
@@ -88,6 +89,7 @@ ODOM_FRAME = "odom"
 RANGE_FRAME = "ultrasonic_front"
 WORLD_FRAME = "world"
 SCENARIO_ENV = "SANAV_SIM_SCENARIO"
+SUPERVISOR_DECIDES_ENV = "SANAV_SIM_SUPERVISOR_DECIDES_SUCCESS"
 """When set, overrides the `scenario` option: how `sanav sim --scenario` reaches the world without a profile."""
 _SENSOR_STREAM = 0x5E75
 """Mixed into the sensor noise seed so it never shares a stream with the env's own generator."""
@@ -102,6 +104,10 @@ class SimWorldOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     episode: int = 0
     autostart: bool = True
     """Start `episode` with `seed` at once; otherwise wait for a request on episode/request."""
+    end_on_true_success: bool = True
+    """False: the world never ends an episode on its own 15 cm ground truth, so the robot drives on until
+    the safety supervisor's sensors decide, as on the robot (`sanav sim` sets this; collisions and the
+    timeout still end it, they are physical)."""
     width: int = 640
     height: int = 480
     camera_hz: float = 10.0
@@ -353,6 +359,8 @@ class SimWorldNode(Node):
         super().__init__(options)
         if scenario := os.environ.get(SCENARIO_ENV):
             self.options["scenario"] = scenario
+        if os.environ.get(SUPERVISOR_DECIDES_ENV) == "1":
+            self.options["end_on_true_success"] = False
         try:
             self.config = msgspec.convert(self.options, SimWorldOptions)
         except msgspec.ValidationError as exc:
@@ -491,7 +499,8 @@ class SimWorldNode(Node):
 
     def _start(self, key: EpisodeKey, scenario: Scenario) -> None:
         if self.env is None or self.env.scenario != scenario:
-            env = CrowdNavEnv(scenario=scenario)
+            limits = DEFAULT_LIMITS if self.config.end_on_true_success else replace(DEFAULT_LIMITS, success_gap_m=-1.0)
+            env = CrowdNavEnv(scenario=scenario, limits=limits)
             if self.env is not None:
                 self.env.close()
             self.env = env
