@@ -130,11 +130,11 @@ def sim(
     except NodeDied as exc:
         err_console.print(f"[bold red]error:[/] {exc}", soft_wrap=True, highlight=False)
         code = 1
-        records = []
+        records = stack.records
     except KeyboardInterrupt:
         err_console.print("interrupted: stopping every node")
         code = 130
-        records = []
+        records = stack.records
     finally:
         stack.stop()
     if records:

@@ -100,6 +100,8 @@ class Stack:
         self.router = free_endpoint()
         self.processes: list[StackProcess] = []
         self.session = None
+        self.records: list[EpisodeRecord] = []
+        """Episodes finished so far (kept when a run is interrupted)."""
 
     # -- processes ----------------------------------------------------------------------------------------
     def _spawn(self, name: str, args: list[str], env: dict[str, str] | None = None) -> None:
@@ -195,7 +197,7 @@ class Stack:
         proposals: list[float] = []
         subs.append(subscribe(self.session, topics.CMD_POLICY, ROBOT, lambda _msg: proposals.append(time.monotonic())))
         requests = TypedPublisher(self.session, topics.EPISODE_REQUEST, ROBOT)
-        records: list[EpisodeRecord] = []
+        records = self.records
         try:
             # Start only once the policy is proposing commands: until then the supervisor would rightly fault.
             ready_by = time.monotonic() + 90.0
