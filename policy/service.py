@@ -506,7 +506,10 @@ class PolicyServiceNode(Node):
             return
         v, w = (float(x) for x in out.action)
         assert self._cmd is not None and self._debug is not None
-        self._cmd.put(VelocityCommand(v_mps=v, w_radps=w, source=f"policy:{core.runner.name}"[:64]))
+        # stamp_ns is the colour frame's capture time: the command's provenance, which the safety node
+        # carries on to cmd/safe so the base can tell how old the picture behind its command is.
+        self._cmd.put(VelocityCommand(v_mps=v, w_radps=w, source=f"policy:{core.runner.name}"[:64],
+                                      stamp_ns=colour.stamp_ns))
         published_ns = time.time_ns()
         self.counts["published"] += 1
         latency_ms = (published_ns - colour.stamp_ns) / 1e6

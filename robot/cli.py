@@ -444,6 +444,23 @@ def bench_safety_cmd(
         json_path.write_text(json.dumps({"estimator": estimator, "latency": latency}, indent=2, default=str))
 
 
+@bench_app.command("stack")
+def bench_stack_cmd(
+    scenario: Annotated[str, typer.Option()] = "static4",
+    episodes: Annotated[int, typer.Option(min=1)] = 5,
+    policy: Annotated[str, typer.Option(help="'shipped', 'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
+    json_path: Annotated[Path | None, typer.Option("--json")] = None,
+) -> None:
+    """Camera frame timestamp -> safe command at the base through every process: p50/p99, deadline share."""
+    from robot.bench_stack import bench_stack_latency
+
+    _scenario_or_exit(scenario)
+    result = bench_stack_latency(scenario, episodes, policy=_resolve_policy(policy))
+    console.print(result)
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=2))
+
+
 @bench_app.command("detection")
 def bench_detection_cmd(
     quick: Annotated[bool, typer.Option(help="The small frame set (seconds instead of a minute).")] = False,

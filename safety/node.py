@@ -216,6 +216,8 @@ class SafetyNode(Node):
         self.supervisor: SafetySupervisor | None = None
         self.inbox = Inbox(self.settings.inbox_size)
         self.ticks = 0
+        self._policy_stamp_ns = 0
+        """Capture stamp of the frame behind the newest policy command (0: none yet)."""
         self.urgent_ticks = 0
         self.episode_refusals = 0
         self.last_result: TickResult | None = None
@@ -286,6 +288,8 @@ class SafetyNode(Node):
         self.inbox.put("odometry", (message.x_m, message.y_m, message.yaw_rad, _age_s(message)))
 
     def _on_policy(self, message: VelocityCommand) -> None:
+        # Provenance: the camera frame the proposal was computed from, carried on to cmd/safe.
+        self._policy_stamp_ns = message.stamp_ns
         self.inbox.put("policy", (message.v_mps, message.w_radps))
 
     def _on_policy_rejected(self) -> None:
@@ -334,7 +338,11 @@ class SafetyNode(Node):
                 self._apply(supervisor, at_s, kind, data)
             result = supervisor.tick(now)
             self.last_result = result
-            cmd.put(VelocityCommand(v_mps=result.command.v_mps, w_radps=result.command.w_radps, source="safety"))
+            # A passed command keeps the stamp of the frame it came from (frame-to-base latency); a zero
+            # command is the supervisor's own, stamped now.
+            stamp = 0 if result.command.is_zero else self._policy_stamp_ns
+            cmd.put(VelocityCommand(v_mps=result.command.v_mps, w_radps=result.command.w_radps, source="safety",
+                                    stamp_ns=stamp))
             self._urgent_range_m = self._urgent_threshold(supervisor, result)
             self._stale_deadline_s = self._first_stale_deadline(supervisor, result)
             if urgent:

@@ -81,3 +81,15 @@ def test_ctrl_c_stops_every_node(tmp_path):
     proc.communicate(timeout=120)
     assert proc.returncode != 0
     assert _processes_using(router) == []
+
+
+@pytest.mark.slow
+def test_commands_carry_the_frame_stamp_through_policy_and_safety():
+    from robot.bench_stack import bench_stack_latency
+
+    result = bench_stack_latency("easy_ahead", episodes=1, policy="scripted")
+    safe, proposals = result["frame_to_safe_ms"], result["frame_to_policy_ms"]
+    assert safe["n"] > 5 and proposals["n"] > 5
+    # A command is younger at the policy than at the base, and never older than its frame could be.
+    assert 0.0 < proposals["p50"] <= safe["p50"] < 1000.0
+    assert 0.0 <= result["policy_deadline_met_share"] <= 1.0

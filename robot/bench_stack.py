@@ -1,0 +1,59 @@
+"""`sanav bench stack`: from the camera frame's timestamp to the safe command at the base, through every process.
+
+Provenance timestamps make it exact: the policy service stamps each proposal with the capture time of the
+colour frame it came from, and the safety node stamps a command it passes with the same time. A listener in
+the base's place then reads, for every non-zero `cmd/safe`, the age of the picture behind it. Deadline share:
+the policy proposals published within one control period (0.1 s) of their frame.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from robot import topics
+from robot.messages import VelocityCommand
+from robot.platform import CONTROL_PERIOD_S
+from robot.session import subscribe
+from robot.stack import ROBOT, Stack
+
+
+def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int = 0, policy: str | None = None) -> dict:
+    """p50/p99 of frame -> cmd/policy and frame -> cmd/safe (ms), and the share of on-time proposals."""
+    lock = threading.Lock()
+    safe_ms: list[float] = []
+    policy_ms: list[float] = []
+
+    def on_safe(msg: VelocityCommand) -> None:
+        if msg.v_mps or msg.w_radps:
+            with lock:
+                safe_ms.append((msg.recv_ns - msg.stamp_ns) / 1e6)
+
+    def on_policy(msg: VelocityCommand) -> None:
+        with lock:
+            policy_ms.append((msg.recv_ns - msg.stamp_ns) / 1e6)
+
+    stack = Stack(scenario, policy)
+    try:
+        stack.start()
+        subs = [subscribe(stack.session, topics.CMD_SAFE, ROBOT, on_safe),
+                subscribe(stack.session, topics.CMD_POLICY, ROBOT, on_policy)]
+        records = stack.run_episodes(episodes, seed)
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        stack.stop()
+
+    def pct(values: list[float], q: float) -> float | None:
+        return float(np.percentile(values, q)) if values else None
+
+    with lock:
+        on_time = sum(v <= CONTROL_PERIOD_S * 1e3 for v in policy_ms)
+        return {
+            "scenario": scenario,
+            "episodes": len(records),
+            "frame_to_safe_ms": {"p50": pct(safe_ms, 50), "p99": pct(safe_ms, 99), "n": len(safe_ms)},
+            "frame_to_policy_ms": {"p50": pct(policy_ms, 50), "p99": pct(policy_ms, 99), "n": len(policy_ms)},
+            "policy_deadline_met_share": on_time / len(policy_ms) if policy_ms else None,
+        }
