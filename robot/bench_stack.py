@@ -2,7 +2,9 @@
 
 Provenance timestamps make it exact: the policy service stamps each proposal with the capture time of the
 colour frame it came from, and the safety node stamps a command it passes with the same time. A listener in
-the base's place then reads, for every non-zero `cmd/safe`, the age of the picture behind it. Deadline share:
+the base's place then reads, for the first `cmd/safe` carrying each frame's stamp, the age of that picture.
+In the sim profile the frame's stamp is the world state it shows, so the renderer's 40-60 ms per frame is
+part of the figure; on the robot the stamp is the camera's exposure time. Deadline share:
 the policy proposals published within one control period (0.1 s) of their frame.
 """
 
@@ -25,9 +27,14 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
     safe_ms: list[float] = []
     policy_ms: list[float] = []
 
+    seen: set[int] = set()
+
     def on_safe(msg: VelocityCommand) -> None:
-        if msg.v_mps or msg.w_radps:
+        # The safety node repeats the newest passed command every 20 ms tick with the same frame stamp;
+        # the latency is that of its first appearance at the base.
+        if (msg.v_mps or msg.w_radps) and msg.stamp_ns not in seen:
             with lock:
+                seen.add(msg.stamp_ns)
                 safe_ms.append((msg.recv_ns - msg.stamp_ns) / 1e6)
 
     def on_policy(msg: VelocityCommand) -> None:
