@@ -28,9 +28,11 @@ The `log_*` functions take a `rerun.RecordingStream` and a message and only log:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -517,6 +519,12 @@ class WebViewer:
         return f"{self.url}/?url={quote(self.grpc_url, safe='')}"
 
     def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the launcher and the viewer binary it started as its own child.
+
+        The viewer stays in this node's process group (so killing the node's group, as `sanav sim` and
+        systemd do, takes it too); stopping only the launcher would leave the binary running.
+        """
+        children = _descendants(self.process.pid)
         if self.process.poll() is None:
             self.process.terminate()
             try:
@@ -524,6 +532,29 @@ class WebViewer:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait()
+        for pid in children:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, signal.SIGKILL)
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process below `pid`, from /proc (no psutil needed)."""
+    parents: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        parents.setdefault(ppid, []).append(int(entry.name))
+    found, todo = [], [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
 
 
 def open_recording(options: DashboardOptions, recording_id: str | None = None,
