@@ -121,6 +121,12 @@ def sim(
         console.print(f"episode {r.index + 1:3d} seed {r.seed}: {r.outcome:9s}{world} {r.time_s:5.1f} s, "
                       f"min clearance {r.min_clearance_m:.2f} m  {r.supervisor_reason}", highlight=False)
 
+    def on_sigterm(_signum, _frame):  # a service manager's stop: clean up exactly as on Ctrl-C
+        raise KeyboardInterrupt
+
+    import signal
+
+    signal.signal(signal.SIGTERM, on_sigterm)
     code = 0
     try:
         stack.start()

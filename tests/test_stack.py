@@ -73,11 +73,12 @@ def test_a_dead_node_is_named_and_the_run_fails(tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_stops_every_node(tmp_path):
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_stops_every_node(tmp_path, stop_signal):
     proc = _start(tmp_path, "--episodes", "50")
     router = _router_of(proc)
     time.sleep(15.0)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(stop_signal)
     proc.communicate(timeout=120)
     assert proc.returncode != 0
     assert _processes_using(router) == []
