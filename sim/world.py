@@ -321,9 +321,6 @@ class World:
             return None
         return max(reading, ULTRASONIC_MIN_M)
 
-    def _pixel_rays(self, camera: D435Config) -> tuple[np.ndarray, np.ndarray]:
-        return self._rays(*camera.ray_grid())
-
     def _rays(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cam, yaw = self.camera_pose()
         uu, vv = np.meshgrid(u, v)
@@ -331,43 +328,39 @@ class World:
         # camera z (forward) = (c, s, 0); camera x (right) = (s, -c, 0); camera y (down) = (0, 0, -1)
         return cam, np.stack([c + uu * s, s - uu * c, -vv], -1).reshape(-1, 3)
 
-    def raycast_depth(
-        self, camera: D435Config, groups: tuple[int, ...] = (0, 1, 2, 3)
+    def raycast_grid(
+        self, u: np.ndarray, v: np.ndarray, max_range_m: float, groups: tuple[int, ...] = (0, 1, 2, 3)
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Reference depth: one `mj_multiRay` over every pixel. Returns (z-depth, inf = no hit; label map).
+        """One `mj_multiRay` over the pixel grid u (W,) x v (H,) in normalised image coordinates.
 
-        With unnormalised camera-frame directions (u, v, 1) the returned distance is already z-depth.
+        Returns (z-depth, inf = no hit; label map), both (H, W). With unnormalised camera-frame directions
+        (u, v, 1) the returned distance is already z-depth.
         """
-        cam, dirs = self._pixel_rays(camera)
+        cam, dirs = self._rays(u, v)
         n = len(dirs)
         geomid = np.zeros(n, np.int32)
         dist = np.zeros(n)
         group = np.zeros(6, np.uint8)
         group[list(groups)] = 1
         mujoco.mj_multiRay(
-            self.model, self.data, cam, dirs.ravel(), group, 1, self.robot_body, geomid, dist, None, n,
-            camera.max_z_m * 2.0,
-        )
-        hit = geomid >= 0
-        depth = np.where(hit & (dist >= 0), dist, np.inf).reshape(camera.height, camera.width)
-        label = np.where(hit, self.geom_label[np.maximum(geomid, 0)], LABEL_NONE).astype(np.int8)
-        return depth, label.reshape(camera.height, camera.width)
-
-    def depth_rays(self, u: np.ndarray, v: np.ndarray, max_range_m: float) -> np.ndarray:
-        """Clean z-depth (inf = no hit) for the pixel grid u (W,) x v (H,) in normalised image coordinates.
-
-        Used to read the target's depth at the D435's full resolution inside the detected box, as the
-        robot does, without rendering the whole full-resolution frame.
-        """
-        cam, dirs = self._rays(u, v)
-        n = len(dirs)
-        geomid = np.zeros(n, np.int32)
-        dist = np.zeros(n)
-        group = np.array([1, 1, 1, 1, 0, 0], np.uint8)
-        mujoco.mj_multiRay(
             self.model, self.data, cam, dirs.ravel(), group, 1, self.robot_body, geomid, dist, None, n, max_range_m
         )
-        return np.where(geomid >= 0, dist, np.inf).reshape(len(v), len(u))
+        hit = geomid >= 0
+        shape = (len(v), len(u))
+        depth = np.where(hit & (dist >= 0), dist, np.inf).reshape(shape)
+        label = np.where(hit, self.geom_label[np.maximum(geomid, 0)], LABEL_NONE).astype(np.int8).reshape(shape)
+        return depth, label
+
+    def raycast_depth(
+        self, camera: D435Config, groups: tuple[int, ...] = (0, 1, 2, 3)
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Reference depth of a whole frame: (z-depth, inf = no hit; label map)."""
+        return self.raycast_grid(*camera.ray_grid(), camera.max_z_m * 2.0, groups)
+
+    def depth_rays(self, u: np.ndarray, v: np.ndarray, max_range_m: float) -> np.ndarray:
+        """Clean z-depth for a pixel grid: reads the target's depth at the D435's full resolution inside the
+        detected box, as the robot does, without rendering the whole full-resolution frame."""
+        return self.raycast_grid(u, v, max_range_m)[0]
 
     def depth_frame(self, camera: D435Config, backend: str = "mujoco") -> tuple[np.ndarray, np.ndarray, float]:
         """Clean z-depth (inf = no hit), label map, and the fraction of the target's pixels not occluded."""

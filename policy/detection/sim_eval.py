@@ -172,34 +172,11 @@ def cast_pixels(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Clean z-depth (inf = no hit) and label map of the pixels `window` = (col0, row0, col1, row1) of `camera`.
 
-    The rays start at the rendered camera ('d435' in the MJCF) with its orientation, so they hit what the RGB
-    image shows pixel for pixel; `World.raycast_depth` uses the depth camera's pose, 13 mm behind it.
+    The rendered 'd435' camera sits at `World.camera_pose()`, so these rays hit what the RGB image shows.
     """
     col0, row0, col1, row1 = window
-    cam_id = world.model.camera("d435").id
-    origin = world.data.cam_xpos[cam_id].copy()
-    rot = world.data.cam_xmat[cam_id].reshape(3, 3)
-    u = (np.arange(col0, col1) + 0.5 - camera.cx) / camera.fx
-    v = (np.arange(row0, row1) + 0.5 - camera.cy) / camera.fy
-    uu, vv = np.meshgrid(u, v)
-    # MuJoCo cameras look along -z with y up; (u, -v, -1) has unit length along the optical axis, so the
-    # ray distance is z-depth.
-    local = np.stack([uu, -vv, -np.ones_like(uu)], -1).reshape(-1, 3)
-    dirs = local @ rot.T
-    n = len(dirs)
-    geomid = np.zeros(n, np.int32)
-    dist = np.zeros(n)
-    group = np.zeros(6, np.uint8)
-    group[list(groups)] = 1
-    mujoco.mj_multiRay(
-        world.model, world.data, origin, dirs.ravel(), group, 1, world.robot_body, geomid, dist, None, n,
-        camera.max_z_m * 2.0,
-    )
-    hit = geomid >= 0
-    shape = (row1 - row0, col1 - col0)
-    depth = np.where(hit & (dist >= 0), dist, np.inf).reshape(shape)
-    label = np.where(hit, world.geom_label[np.maximum(geomid, 0)], 0).astype(np.int8).reshape(shape)
-    return depth, label
+    u, v = camera.ray_grid()
+    return world.raycast_grid(u[col0:col1], v[row0:row1], camera.max_z_m * 2.0, groups)
 
 
 def ground_truth(world: World, camera: D435Config) -> tuple[tuple[float, float, float, float] | None, float]:
