@@ -16,7 +16,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -52,12 +52,20 @@ class DistillConfig:
     num_threads: int = 2
     hours: float | None = None
     cnn: str = "default"
+    fov_aware_teacher: bool = False
+    init_from: str | None = None
+    """A san-td3 checkpoint to start the student from (continues an earlier distillation)."""
 
 
-def teacher_for(env) -> PrivilegedTeacher:
-    """Planner settings per scenario: fast pedestrians need a longer look-ahead."""
+def teacher_for(env, fov_aware: bool = False) -> PrivilegedTeacher:
+    """Planner settings per scenario: fast pedestrians need a longer look-ahead.
+
+    `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`).
+    """
     fast = env.scenario.obstacles.speed_max_mps > 0.5
     config = TeacherConfig(horizon_s=2.5, uncertainty_mps=0.1) if fast else TeacherConfig()
+    if fov_aware:
+        config = replace(config, fov_deg=env.camera.hfov_deg)
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
 
@@ -113,9 +121,14 @@ class Distiller:
         torch.set_num_threads(config.num_threads)
         self.rng = np.random.default_rng(config.seed)
         self.envs = {name: CrowdNavEnv(scenario=name) for name in config.scenarios}
-        self.teachers = {name: teacher_for(env) for name, env in self.envs.items()}
+        self.teachers = {name: teacher_for(env, config.fov_aware_teacher) for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
-        self.agent = make_agent(TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn), first.spec_obs)
+        if config.init_from:
+            from policy.checkpoint import load_agent
+
+            _algo, self.agent = load_agent(config.init_from)
+        else:
+            self.agent = make_agent(TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn), first.spec_obs)
         self.scaler = ActionScaler()
         self.optimizer = torch.optim.Adam([*self.agent.encoder.parameters(), *self.agent.actor.parameters()], lr=config.lr)
         self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m)
@@ -134,6 +147,7 @@ class Distiller:
             name = self.config.scenarios[int(self.rng.integers(len(self.config.scenarios)))]
             env, teacher = self.envs[name], self.teachers[name]
             obs, _ = env.reset(seed=int(self.rng.integers(1 << 31)))
+            teacher.reset()
             use_teacher = self.rng.random() < beta  # per-episode mixture keeps each rollout coherent
             while True:
                 label = teacher.act(env.privileged_state())

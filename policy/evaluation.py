@@ -61,31 +61,35 @@ class TeacherController:
 
     name = "teacher"
 
-    def __init__(self) -> None:
+    def __init__(self, fov_aware: bool = False) -> None:
         self.env = None
         self.teacher = None
+        self.fov_aware = fov_aware
+        self.name = "teacher-fov" if fov_aware else "teacher"
 
     def bind(self, env) -> None:
         from policy.distill import teacher_for
 
         if env is not self.env:
-            self.env, self.teacher = env, teacher_for(env)
+            self.env, self.teacher = env, teacher_for(env, self.fov_aware)
 
     def reset(self) -> None:
-        """Stateless planner."""
+        if self.teacher is not None:
+            self.teacher.reset()
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return self.teacher.act(self.env.privileged_state())
 
 
 def make_controller(spec: str) -> Controller:
-    """'scripted' for the baseline, 'teacher' for the privileged planner, or a checkpoint path."""
+    """'scripted' for the baseline, 'teacher' (or 'teacher-fov', limited to what the camera saw) for the
+    privileged planner, or a checkpoint path."""
     if spec == "scripted":
         from policy.scripted import ScriptedController
 
         return ScriptedController()
-    if spec == "teacher":
-        return TeacherController()
+    if spec in ("teacher", "teacher-fov"):
+        return TeacherController(fov_aware=spec == "teacher-fov")
     from policy.checkpoint import load_controller
 
     return load_controller(spec)
@@ -101,7 +105,11 @@ def run_episode(env, controller: Controller, index: int, seed: int, record: bool
     obstacles = [[tuple(p) for p in env.unwrapped.world.obstacle_xy]] if record else None
     target_xy = tuple(info["target_xy"]) if record else None
     while True:
-        obs, _reward, terminated, truncated, info = env.step(controller.act(obs))
+        action = controller.act(obs)
+        verdict = getattr(controller, "terminal_outcome", None)
+        if verdict is not None:  # the supervisor ended the episode (sanav eval --supervisor), as in the stack
+            return EpisodeResult(index, seed, verdict, env.unwrapped.episode_summary(), trajectory, obstacles, target_xy)
+        obs, _reward, terminated, truncated, info = env.step(action)
         if record:
             trajectory.append(tuple(info["robot_pose"][:2]))
             obstacles.append([tuple(p) for p in env.unwrapped.world.obstacle_xy])
@@ -109,16 +117,20 @@ def run_episode(env, controller: Controller, index: int, seed: int, record: bool
             return EpisodeResult(index, seed, info["outcome"], info["episode_stats"], trajectory, obstacles, target_xy)
 
 
-def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int]) -> list[EpisodeResult]:
+def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool]) -> list[EpisodeResult]:
     import torch
 
     torch.set_num_threads(1)
     import sim  # noqa: F401  (registers the env)
     from sim.env import CrowdNavEnv
 
-    scenario, controller_spec, env_kwargs, indices, seed, record_first = args
+    scenario, controller_spec, env_kwargs, indices, seed, record_first, supervised = args
     env = CrowdNavEnv(scenario=scenario, **env_kwargs)
     controller = make_controller(controller_spec)
+    if supervised:
+        from safety.sim_gate import SupervisedController
+
+        controller = SupervisedController(controller, seed=seed + indices[0])
     out = [run_episode(env, controller, i, seed + i, record=i < record_first) for i in indices]
     env.close()
     return out
@@ -133,13 +145,17 @@ def evaluate(
     env_kwargs: dict[str, Any] | None = None,
     record_first: int = 0,
     progress: Callable[[int], None] | None = None,
+    supervised: bool = False,
 ) -> list[EpisodeResult]:
-    """Run `episodes` episodes split over worker processes; results come back ordered by index."""
+    """Run `episodes` episodes split over worker processes; results come back ordered by index.
+
+    `supervised` puts the safety supervisor between controller and env (safety.sim_gate), as in `sanav sim`.
+    """
     workers = max(1, min(workers or os.cpu_count() or 1, episodes))
     env_kwargs = env_kwargs or {}
     chunk = max(1, min(10, episodes // (workers * 4) or 1))
     jobs = [
-        (scenario, controller_spec, env_kwargs, list(range(i, min(i + chunk, episodes))), seed, record_first)
+        (scenario, controller_spec, env_kwargs, list(range(i, min(i + chunk, episodes))), seed, record_first, supervised)
         for i in range(0, episodes, chunk)
     ]
     results: list[EpisodeResult] = []

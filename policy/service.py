@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import cv2
 import msgspec
 import numpy as np
 
@@ -438,6 +439,8 @@ class PolicyServiceNode(Node):
 
     def setup(self, ctx: NodeContext) -> None:
         settings = self.settings
+        # One OpenCV thread: a frame's few-ms work split over both cores only makes the other nodes wait.
+        cv2.setNumThreads(1)
         self._camera_timeout_s = settings.camera_timeout_s or ctx.profile.timeouts.camera_s
         control_hz = ctx.rate_hz if settings.trigger == "rate" else settings.rate_hz or ctx.profile.rates.policy_hz
         self.control_period_s = 1.0 / control_hz

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot.platform import FOOTPRINT_RADIUS_M, V_MAX_MPS, W_MAX_RADPS
+from robot.platform import CONTROL_PERIOD_S, FOOTPRINT_RADIUS_M, V_MAX_MPS, W_MAX_RADPS
 from sim.layout import TARGET_BASE_RADIUS_M
 
 
@@ -31,6 +31,14 @@ class TeacherConfig:
     heading_weight: float = 0.3
     uncertainty_mps: float = 0.15
     """Growth of the berth given to moving obstacles per second of look-ahead."""
+    fov_deg: float | None = None
+    """When set, plan only around obstacles the camera has seen (inside this FOV) within `memory_s`.
+
+    A teacher that dodges what the student cannot see gives labels the student cannot explain, and
+    behaviour cloning averages them into mush; limiting the teacher to the camera's view keeps them imitable.
+    """
+    memory_s: float = 1.5
+    view_range_m: float = 8.0
 
 
 class PrivilegedTeacher:
@@ -47,9 +55,31 @@ class PrivilegedTeacher:
         w = np.linspace(-W_MAX_RADPS, W_MAX_RADPS, cfg.w_samples)
         self.candidates = np.stack(np.meshgrid(v, w, indexing="ij"), -1).reshape(-1, 2)
         self.times = np.arange(1, round(cfg.horizon_s / cfg.dt_s) + 1) * cfg.dt_s
+        self.reset()
 
     def reset(self) -> None:
-        """Stateless."""
+        """Forget which obstacles were seen (only matters with `fov_deg`)."""
+        self._last_seen_s: np.ndarray | None = None
+        self._clock_s = 0.0
+
+    def visible_obstacles(self, state: dict[str, np.ndarray]) -> np.ndarray:
+        """Boolean mask of obstacles the planner may use: all, or those seen within the memory window."""
+        n = len(state["obstacle_xy"])
+        if self.config.fov_deg is None:
+            return np.ones(n, bool)
+        if getattr(self, "_last_seen_s", None) is None or len(self._last_seen_s) != n:
+            self._last_seen_s = np.full(n, -np.inf)
+            self._clock_s = 0.0
+        x, y, yaw = state["robot_pose"]
+        rel = state["obstacle_xy"] - np.array([x, y])
+        dist = np.linalg.norm(rel, axis=1)
+        bearing = np.angle(np.exp(1j * (np.arctan2(rel[:, 1], rel[:, 0]) - yaw)))
+        angular_radius = np.arctan2(self.obstacle_radius, np.maximum(dist, 1e-6))
+        in_view = (np.abs(bearing) - angular_radius < np.radians(self.config.fov_deg) / 2) & (dist < self.config.view_range_m)
+        self._last_seen_s[in_view] = self._clock_s
+        usable = self._clock_s - self._last_seen_s <= self.config.memory_s
+        self._clock_s += CONTROL_PERIOD_S  # act() is called once per control tick
+        return usable
 
     def _rollout(self, pose: np.ndarray) -> np.ndarray:
         """(K, T, 2) robot positions for every candidate under constant (v, w) (exact unicycle arcs)."""
@@ -70,8 +100,10 @@ class PrivilegedTeacher:
         target = state["target_xy"]
         path = self._rollout(pose)  # (K, T, 2)
         gap = np.full(path.shape[:2], np.inf)
-        if len(state["obstacle_xy"]):
-            future = state["obstacle_xy"][None, :, :] + self.times[:, None, None] * state["obstacle_vel"][None, :, :]
+        usable = self.visible_obstacles(state)
+        if usable.any():
+            xy, vel = state["obstacle_xy"][usable], state["obstacle_vel"][usable]
+            future = xy[None, :, :] + self.times[:, None, None] * vel[None, :, :]
             d = np.linalg.norm(path[:, :, None, :] - future[None], axis=-1)  # (K, T, N)
             # Their velocities wander (Brownian): the further ahead, the wider the berth.
             gap = d.min(axis=2) - self.obstacle_radius - FOOTPRINT_RADIUS_M - cfg.uncertainty_mps * self.times[None, :]

@@ -167,6 +167,7 @@ def eval_cmd(
     workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
     noise: Annotated[bool, typer.Option(help="D435 depth noise and holes on/off.")] = True,
     latency: Annotated[float, typer.Option(help="Actuation latency in seconds (robustness rows).")] = 0.0,
+    supervisor: Annotated[bool, typer.Option(help="Gate commands through the safety supervisor, as `sanav sim` does.")] = False,
 ) -> None:
     """Fast in-process benchmark of a controller on a scenario."""
     from tqdm import tqdm
@@ -177,7 +178,7 @@ def eval_cmd(
 
     _scenario_or_exit(scenario)
     policy = _resolve_policy(policy)
-    if policy not in ("scripted", "teacher"):
+    if policy not in ("scripted", "teacher", "teacher-fov"):
         from policy.checkpoint import CheckpointError, load_agent
 
         if not Path(policy).is_file():
@@ -194,11 +195,12 @@ def eval_cmd(
     with tqdm(total=episodes, desc=f"eval {scenario}", unit="ep", file=sys.stderr) as bar:
         results = evaluate(
             scenario, policy, episodes, seed=seed, workers=workers, env_kwargs=env_kwargs,
-            record_first=plot_episodes if plot else 0, progress=bar.update,
+            record_first=plot_episodes if plot else 0, progress=bar.update, supervised=supervisor,
         )
     summary = summarise(results, scenario, policy, seed)
     summary["noise"] = noise
     summary["actuation_latency_s"] = latency
+    summary["supervisor"] = supervisor
     console.print(_summary_table(summary))
     if json_path:
         write_json(summary, json_path)
@@ -220,6 +222,7 @@ def eval_all(
     out: Annotated[Path | None, typer.Option(help="Folder for one JSON per scenario and table.md.")] = None,
     workers: Annotated[int, typer.Option(min=1)] = 2,
     scenario: Annotated[list[str] | None, typer.Option(help="Scenarios (default: the paper's ten).")] = None,
+    supervisor: Annotated[bool, typer.Option(help="Gate commands through the safety supervisor, as `sanav sim` does.")] = False,
 ) -> None:
     """Evaluate one controller on every paper scenario and print a markdown table (the README's tables)."""
     from tqdm import tqdm
@@ -233,8 +236,10 @@ def eval_all(
     for name in names:
         _scenario_or_exit(name)
         with tqdm(total=episodes, desc=f"eval {name}", unit="ep", file=sys.stderr) as bar:
-            results = evaluate(name, policy, episodes, seed=seed, workers=workers, progress=bar.update)
+            results = evaluate(name, policy, episodes, seed=seed, workers=workers, progress=bar.update,
+                               supervised=supervisor)
         summary = summarise(results, name, policy, seed)
+        summary["supervisor"] = supervisor
         if out:
             write_json(summary, out / f"{name}.json")
         lo, hi = summary["success_ci95"]
@@ -308,12 +313,17 @@ def distill(
     hours: Annotated[float | None, typer.Option(help="Stop after this wall-clock budget.")] = None,
     seed: Annotated[int, typer.Option()] = 0,
     num_threads: Annotated[int, typer.Option(help="torch threads (1 on a busy machine).")] = 1,
+    fov_aware_teacher: Annotated[bool, typer.Option(help="Teacher plans only around obstacles the camera saw lately.")] = False,
+    init_from: Annotated[Path | None, typer.Option(help="Start the student from this san-td3 checkpoint.")] = None,
+    beta: Annotated[str | None, typer.Option(help="Teacher share per round, comma-separated (default 1,.5,.3,.2,.1).")] = None,
 ) -> None:
     """Distil the privileged teacher into the depth student (DAgger): the fast variant of the shipped policy."""
     from policy.distill import DistillConfig, Distiller
 
+    extra = {"beta_schedule": tuple(float(b) for b in beta.split(","))} if beta else {}
     cfg = DistillConfig(rounds=rounds, steps_per_round=steps_per_round, updates_per_round=updates_per_round,
-                        hours=hours, seed=seed, num_threads=num_threads)
+                        hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
+                        init_from=str(init_from) if init_from else None, **extra)
     console.print(Distiller(cfg, run_dir).run())
 
 

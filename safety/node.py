@@ -90,6 +90,10 @@ class SafetyNodeOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=True)
     """Overrides `rates.safety_hz` (read by the runtime)."""
     urgent_ticks: bool = True
     """Tick at once on an urgent input (range inside the stop distance, e-stop, rejected policy command)."""
+    tick_on_command: bool = True
+    """Tick at once when a policy command arrives (as Nav2's collision monitor gates cmd_vel on arrival), so
+    a proposal reaches the base without waiting up to a tick period (on the urgent-tick thread); the 50 Hz
+    loop still runs."""
     urgent_speed_margin_mps: float = 0.05
     """A range is urgent inside the stop distance at (last speed bound + this): the base may speed up."""
     state_hz: float = 5.0
@@ -291,6 +295,9 @@ class SafetyNode(Node):
         # Provenance: the camera frame the proposal was computed from, carried on to cmd/safe.
         self._policy_stamp_ns = message.stamp_ns
         self.inbox.put("policy", (message.v_mps, message.w_radps))
+        supervisor = self.supervisor
+        if self.settings.tick_on_command and supervisor is not None and supervisor.state is SafetyState.RUNNING:
+            self._wake.set()
 
     def _on_policy_rejected(self) -> None:
         self.inbox.put("policy", (math.nan, math.nan))

@@ -303,6 +303,15 @@ class CrowdNavEnv(gym.Env):
         }
 
     # -- privileged state (for teachers, the dashboard and tests; never part of the observation) ----------
+    def episode_summary(self) -> dict[str, float]:
+        """The running episode's statistics so far (for an episode someone else ends, e.g. the supervisor)."""
+        return self._stats.summary()
+
+    @property
+    def odometry_pose(self) -> np.ndarray:
+        """The wheel-odometry pose (x, y, yaw): what the robot believes, drift included; a copy."""
+        return self._odometry.copy()
+
     def privileged_state(self) -> dict[str, np.ndarray]:
         return {
             "robot_pose": self.world.robot_pose,

@@ -18,6 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -38,7 +39,7 @@ from robot.platform import (
 )
 from sim.d435 import D435Config
 from sim.layout import TARGET_BASE_RADIUS_M, TARGET_HEIGHT_M, Layout
-from sim.prism_depth import CameraRays, PrismScene, TargetCone, render_depth
+from sim.prism_depth import CameraRays, DepthFrame, PrismScene, TargetCone, render_depth
 from sim.scenarios import Scenario
 
 LABEL_NONE, LABEL_FLOOR, LABEL_WALL, LABEL_OBSTACLE, LABEL_TARGET = 0, 1, 2, 3, 4
@@ -50,6 +51,8 @@ ULTRASONIC_MAX_M = 4.0
 ULTRASONIC_HALF_ANGLE_DEG = 15.0
 
 PEDESTRIAN_COLOURS = [(0.2, 0.3, 0.7), (0.6, 0.1, 0.1), (0.15, 0.5, 0.2), (0.5, 0.45, 0.4), (0.25, 0.25, 0.3)]
+OBJECT_COLOUR = (0.25, 0.25, 0.28)
+"""Static obstacles (not pedestrians)."""
 
 
 @dataclass(frozen=True)
@@ -106,7 +109,7 @@ def build_mjcf(scenario: Scenario, max_obstacles: int, rgb: D435Config | None = 
     )
     bodies = []
     for i in range(max_obstacles):
-        colour = PEDESTRIAN_COLOURS[i % len(PEDESTRIAN_COLOURS)] if scenario.pedestrian else (0.25, 0.25, 0.28)
+        colour = PEDESTRIAN_COLOURS[i % len(PEDESTRIAN_COLOURS)] if scenario.pedestrian else OBJECT_COLOUR
         bodies.append(
             f'<body name="obstacle{i}" mocap="true" pos="{PARK_XY + 3 * i} {PARK_XY} 0">'
             f'<geom name="obstacle{i}" type="cylinder" size="{obs.radius_m} {obs.height_m / 2}" '
@@ -190,7 +193,7 @@ class World:
         self.time_s = 0.0
         self._renderer: dict[tuple[int, int], mujoco.Renderer] = {}
         self._scene: PrismScene | None = None
-        self._rays_cache: dict[tuple, CameraRays] = {}
+        self._rays_cache: dict[tuple, Any] = {}  # CameraRays, and the colour painters
 
     # -- episode ---------------------------------------------------------------------------------------
     def reset(self, layout: Layout) -> None:
@@ -399,17 +402,58 @@ class World:
         return scene
 
     def _prism_depth(self, camera: D435Config) -> tuple[np.ndarray, np.ndarray, float]:
+        cam, yaw = self.camera_pose()
+        frame = render_depth(self._prism_scene(), cam, yaw, self._camera_rays(camera), camera.max_z_m * 2.0)
+        unoccluded = frame.target_pixels_unoccluded
+        return frame.depth, frame.label, (frame.target_pixels_visible / unoccluded if unoccluded else 0.0)
+
+    def _prism_colour(self, camera: D435Config, frame: DepthFrame | None = None) -> np.ndarray:
+        from sim.prism_colour import ColourPainter
+
+        key = ("colour", camera.width, camera.height, camera.hfov_deg)
+        painter = self._rays_cache.get(key)
+        if painter is None:
+            painter = self._rays_cache[key] = ColourPainter(self._camera_rays(camera))
+        cam, yaw = self.camera_pose()
+        scene = self._prism_scene()
+        if frame is None:
+            frame = render_depth(scene, cam, yaw, painter.rays, camera.max_z_m * 2.0, with_index=True)
+        palette = np.array(PEDESTRIAN_COLOURS if self.scenario.pedestrian else [OBJECT_COLOUR], float)
+        return painter.paint(scene, frame, cam, yaw, palette, (LABEL_FLOOR, LABEL_WALL, LABEL_OBSTACLE, LABEL_TARGET))
+
+    def camera_frames(self, camera: D435Config) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Colour, clean z-depth, labels and the target's visible fraction from one analytic render (the sim
+        camera's fast path: colour and depth share the geometry)."""
+        cam, yaw = self.camera_pose()
+        frame = render_depth(self._prism_scene(), cam, yaw, self._camera_rays(camera), camera.max_z_m * 2.0,
+                             with_index=True)
+        rgb = self._prism_colour(camera, frame)
+        unoccluded = frame.target_pixels_unoccluded
+        return rgb, frame.depth, frame.label, (frame.target_pixels_visible / unoccluded if unoccluded else 0.0)
+
+    def _camera_rays(self, camera: D435Config) -> CameraRays:
         key = (camera.width, camera.height, camera.hfov_deg)
         rays = self._rays_cache.get(key)
         if rays is None:
             rays = self._rays_cache[key] = CameraRays(*camera.ray_grid())
-        cam, yaw = self.camera_pose()
-        frame = render_depth(self._prism_scene(), cam, yaw, rays, camera.max_z_m * 2.0)
-        unoccluded = frame.target_pixels_unoccluded
-        return frame.depth, frame.label, (frame.target_pixels_visible / unoccluded if unoccluded else 0.0)
+        return rays
 
-    def render_rgb(self, width: int = 640, height: int = 480, camera: str = "d435") -> np.ndarray:
-        """Colour image from MuJoCo's renderer (EGL); the d435 camera has the D435 colour HFOV."""
+    def render_rgb(self, width: int = 640, height: int = 480, camera: str = "d435", backend: str = "mujoco") -> np.ndarray:
+        """Colour image; the d435 camera has the D435 colour HFOV.
+
+        backend "mujoco": MuJoCo's renderer (EGL), the reference and the only one for the top view; "prism":
+        painted from the analytic renderer's labels (sim/prism_colour.py), a few ms instead of 40-60.
+        """
+        if backend == "prism":
+            if camera != "d435":
+                raise ValueError("the prism colour backend renders the d435 camera only")
+            return self._prism_colour(D435Config(width=width, height=height))
+        if backend != "mujoco":
+            raise ValueError(f"colour backend {backend!r}: expected 'mujoco' or 'prism'")
+        # After mj_step the frame positions are those from before its integration (one physics step old):
+        # bring them up to qpos, which the analytic renderer and every gap use.
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
         key = (width, height)
         if key not in self._renderer:
             self._renderer[key] = mujoco.Renderer(self.model, height, width)

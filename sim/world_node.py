@@ -42,6 +42,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
+import cv2
 import msgspec
 import numpy as np
 
@@ -111,7 +112,11 @@ class SimWorldOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     width: int = 640
     height: int = 480
     camera_hz: float = 10.0
-    """Colour + depth frames per second (MuJoCo's renderer costs 20-80 ms a frame on this machine)."""
+    """Colour + depth frames per second."""
+    colour_backend: str = "prism"
+    """"prism": colour painted from the analytic renderer (sim/prism_colour.py, ~5 ms for colour and depth at
+    640x480); "mujoco": MuJoCo's renderer (20-80 ms a frame here, all of it between the frame's stamp and
+    the policy)."""
     info_period_s: float = 1.0
     rate_hz: float | None = None
     """The loop rate (default: `rates.ultrasonic_hz`, the fastest stream the world fakes)."""
@@ -123,6 +128,8 @@ class SimWorldOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             raise ValueError(f"camera_hz {self.camera_hz}: expected (0, 60]")
         if self.seed < 0 or self.episode < 0:
             raise ValueError("seed and episode must be >= 0")
+        if self.colour_backend not in ("prism", "mujoco"):
+            raise ValueError(f"colour_backend {self.colour_backend!r}: expected 'prism' or 'mujoco'")
 
 
 # --- pure parts ----------------------------------------------------------------------------------------------
@@ -261,9 +268,11 @@ class CameraWorker:
         camera: D435Config,
         info_period_s: float,
         rng: np.random.Generator,
+        colour_backend: str = "prism",
     ) -> None:
         self.color, self.depth, self.info = color, depth, info
         self.camera = camera
+        self.colour_backend = colour_backend
         self.info_period_s = info_period_s
         self.rng = rng
         self.frames = 0
@@ -326,8 +335,11 @@ class CameraWorker:
         started = time.monotonic()
         pose = snapshot.robot_pose
         world.reset(Layout(pose[:2].copy(), float(pose[2]), snapshot.target_xy, snapshot.obstacle_xy))
-        rgb = world.render_rgb(self.camera.width, self.camera.height)
-        clean, _label, _visible = world.depth_frame(self.camera, "prism")
+        if self.colour_backend == "prism":
+            rgb, clean, _label, _visible = world.camera_frames(self.camera)
+        else:
+            rgb = world.render_rgb(self.camera.width, self.camera.height)
+            clean, _label, _visible = world.depth_frame(self.camera, "prism")
         depth = depth_to_z16(apply_depth_model(clean, self.camera, self.rng))
         stamp = snapshot.stamp_ns
         self.color.put(Image.from_array(rgb, "rgb8", stamp_ns=stamp, frame_id=CAMERA_FRAME))
@@ -391,6 +403,8 @@ class SimWorldNode(Node):
     # -- lifecycle -----------------------------------------------------------------------------------------
     def setup(self, ctx: NodeContext) -> None:
         self._deadman_s = ctx.profile.timeouts.base_deadman_s
+        # One OpenCV thread: a frame's few-ms work split over both cores only makes the other nodes wait.
+        cv2.setNumThreads(1)
         self._odom = ctx.publisher(ODOM)
         self._range = ctx.publisher(RANGE_FRONT)
         self._truth = ctx.publisher(SIM_TRUTH)
@@ -400,6 +414,7 @@ class SimWorldNode(Node):
         self._camera = CameraWorker(
             ctx.publisher(CAMERA_COLOR), ctx.publisher(CAMERA_DEPTH), ctx.publisher(CAMERA_INFO), self.camera,
             self.config.info_period_s, np.random.default_rng([self.config.seed, _SENSOR_STREAM, 1]),
+            self.config.colour_backend,
         )
         self._camera.start()
         if self.config.autostart:

@@ -229,6 +229,15 @@ def test_passes_the_policy_command_after_start(rig: Rig) -> None:
     assert v_values and all(v == pytest.approx(POLICY[0]) for v in v_values), "fresh inputs: the command passes"
 
 
+def test_a_policy_command_is_gated_on_arrival_while_running(rig: Rig) -> None:
+    """tick_on_command: each 10 Hz proposal gets its own tick, between the 50 Hz ones (urgent_ticks counts them)."""
+    rig.start()
+    before = rig.counts(time.monotonic())
+    after = rig.counts(time.monotonic() + 1.0)
+    extra = after["urgent_ticks"] - before["urgent_ticks"]
+    assert extra >= 5, f"{extra} extra ticks in about a second of 10 Hz policy commands"
+
+
 def test_range_inside_the_stop_distance_stops_and_latches_failed_collision(rig: Rig) -> None:
     rig.start()
     assert wait_until(lambda: rig.watcher.commands[-1][1] == pytest.approx(POLICY[0]), 2.0)

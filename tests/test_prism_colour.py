@@ -1,0 +1,74 @@
+"""The analytic colour path (sim/prism_colour.py) against MuJoCo's renderer, through the cone detector."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from policy.detection.cone import ConeDetector
+from sim.d435 import D435Config
+from sim.env import CrowdNavEnv
+from sim.world_node import SimWorldOptions
+
+CAMERA = D435Config(width=640, height=480)
+
+
+def frames(scenario: str, seeds: range):
+    env = CrowdNavEnv(scenario=scenario)
+    rng = np.random.default_rng(0)
+    for seed in seeds:
+        env.reset(seed=seed)
+        for _ in range(int(rng.integers(0, 15))):
+            _obs, _r, terminated, truncated, _info = env.step(np.array([0.3, rng.uniform(-1, 1)], np.float32))
+            if terminated or truncated:
+                break
+        yield env.world
+
+
+@pytest.mark.parametrize("scenario", ["static4", "dynamic8", "room_crossing"])
+def test_detector_sees_the_same_cone_in_both_renderers(scenario: str) -> None:
+    detector = ConeDetector()
+    compared = 0
+    for world in frames(scenario, range(12)):
+        reference = detector.detect(world.render_rgb(640, 480))
+        painted = detector.detect(world.render_rgb(640, 480, backend="prism"))
+        _depth, label, visible = world.depth_frame(CAMERA, "prism")
+        if visible > 0.5 and np.count_nonzero(label == 4) > 200:  # clearly in view: both must find it
+            assert reference and painted
+        if reference and painted:
+            np.testing.assert_allclose(painted[0].box_xyxy, reference[0].box_xyxy, atol=3.0)
+            compared += 1
+        else:
+            assert not reference and not painted or visible < 0.5 or np.count_nonzero(label == 4) < 200
+    assert compared >= 3
+
+
+def test_one_render_gives_colour_and_the_exact_depth() -> None:
+    world = next(frames("dynamic12", range(1)))
+    rgb, depth, label, visible = world.camera_frames(CAMERA)
+    ref_depth, ref_label, ref_visible = world.depth_frame(CAMERA, "prism")
+    assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
+    np.testing.assert_array_equal(depth, ref_depth)
+    np.testing.assert_array_equal(label, ref_label)
+    assert visible == ref_visible
+    np.testing.assert_array_equal(rgb, world.render_rgb(640, 480, backend="prism"))
+
+
+def test_cone_pixels_keep_the_cone_colour() -> None:
+    """Shading scales brightness only: every target pixel stays orange (R > G > B, hue of (1, 0.4, 0))."""
+    for world in frames("static4", range(8)):
+        rgb, _depth, label, _visible = world.camera_frames(CAMERA)
+        cone = rgb[label == 4].astype(float)
+        if len(cone):
+            assert np.all(cone[:, 0] > cone[:, 1]) and np.all(cone[:, 2] <= 2)
+            np.testing.assert_allclose(cone[:, 1] / cone[:, 0], 0.4, atol=0.03)
+
+
+def test_unknown_backends_are_refused() -> None:
+    world = next(frames("static4", range(1)))
+    with pytest.raises(ValueError, match="colour backend"):
+        world.render_rgb(64, 48, backend="vulkan")
+    with pytest.raises(ValueError, match="d435 camera only"):
+        world.render_rgb(64, 48, camera="top", backend="prism")
+    with pytest.raises(ValueError, match="colour_backend"):
+        SimWorldOptions(colour_backend="vulkan")

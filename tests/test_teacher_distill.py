@@ -1,0 +1,75 @@
+"""The privileged teacher (a training aid) and DAgger distillation into the deployed network."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from policy.checkpoint import load_agent
+from policy.distill import DistillConfig, Distiller
+from policy.teacher import PrivilegedTeacher, TeacherConfig
+from robot.platform import CONTROL_PERIOD_S
+
+FAR_WALL = np.array([[20.0, 20.0, 21.0, 21.0, 1.0]])
+RADIUS = 0.25
+
+
+def state(obstacle_xy, obstacle_vel, yaw: float = 0.0) -> dict[str, np.ndarray]:
+    return {
+        "robot_pose": np.array([0.0, 0.0, yaw]),
+        "robot_twist": np.zeros(2),
+        "target_xy": np.array([3.0, 0.0]),
+        "obstacle_xy": np.asarray(obstacle_xy, float).reshape(-1, 2),
+        "obstacle_vel": np.asarray(obstacle_vel, float).reshape(-1, 2),
+    }
+
+
+def test_teacher_drives_at_a_clear_target_and_dodges_a_crossing_pedestrian() -> None:
+    teacher = PrivilegedTeacher(RADIUS, FAR_WALL)
+    clear = teacher.act(state([], []))
+    assert clear[0] > 0.3 and abs(clear[1]) < 0.2
+    # Beside the robot, out of the camera's view, walking into its path.
+    crossing = state([[0.3, 0.7]], [[0.0, -0.6]])
+    dodged = teacher.act(crossing)
+    assert not np.allclose(dodged, clear)
+
+
+def test_fov_aware_teacher_ignores_what_the_camera_never_saw() -> None:
+    crossing = state([[0.3, 0.7]], [[0.0, -0.6]])
+    clear = PrivilegedTeacher(RADIUS, FAR_WALL).act(state([], []))
+    fov = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=69.4))
+    assert not fov.visible_obstacles(crossing)[0]
+    fov.reset()
+    np.testing.assert_allclose(fov.act(crossing), clear)
+
+
+def test_fov_aware_teacher_remembers_a_seen_obstacle_for_memory_s() -> None:
+    config = TeacherConfig(fov_deg=69.4, memory_s=0.5)
+    teacher = PrivilegedTeacher(RADIUS, FAR_WALL, config)
+    ahead = state([[2.0, 0.0]], [[0.0, 0.0]])
+    behind = state([[-2.0, 0.0]], [[0.0, 0.0]])
+    assert teacher.visible_obstacles(ahead)[0]
+    remembered = [bool(teacher.visible_obstacles(behind)[0]) for _ in range(8)]
+    steps = round(config.memory_s / CONTROL_PERIOD_S)
+    assert remembered[:steps] == [True] * steps and not any(remembered[steps:])
+    teacher.reset()
+    assert not teacher.visible_obstacles(behind)[0], "reset forgets"
+
+
+@pytest.mark.parametrize("fov_aware", [False, True])
+def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_aware: bool) -> None:
+    config = DistillConfig(scenarios=("static4",), rounds=1, steps_per_round=80, updates_per_round=3,
+                           batch_size=16, capacity=1000, eval_episodes=1, eval_scenario="static4",
+                           num_threads=1, fov_aware_teacher=fov_aware)
+    summary = Distiller(config, tmp_path / "a").run()
+    assert summary["dataset"] >= 80
+    for name in ("policy.pt", "best_policy.pt", "distill_log.csv", "summary.json"):
+        assert (tmp_path / "a" / name).is_file()
+    algo, first = load_agent(tmp_path / "a" / "policy.pt")
+    assert algo == "san-td3"
+    resumed = Distiller(dataclasses.replace(config, init_from=str(tmp_path / "a" / "policy.pt")), tmp_path / "b")
+    for a, b in zip(first.actor.parameters(), resumed.agent.actor.parameters(), strict=True):
+        assert torch.equal(a, b)
