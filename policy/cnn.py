@@ -58,19 +58,36 @@ def _block_starts(size_in: int, size_out: int) -> np.ndarray:
     return (np.arange(size_out) * size_in) // size_out
 
 
-def min_pool_depth(depth_hw: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
+def min_pool_depth(depth_hw: np.ndarray, out_hw: tuple[int, int],
+                   valid_range: tuple[float, float] | None = None) -> np.ndarray:
     """Down-sample a depth image (metres) by taking the nearest valid return in each block.
 
     Min-pooling keeps thin obstacles that averaging would wash out, and treating holes (0, NaN, inf,
     negative) as "no data" rather than "distance 0" keeps the D435's invalid pixels from turning into
     phantom obstacles; a block with no valid pixel at all stays 0 (a hole) in the output. Blocks tile the
     input without overlap and need not be the same size, so 480x848 -> 48x80 works (10 x 10-11 pixels).
+    `valid_range` (lo > 0, hi): readings outside it count as holes too (the sensor's MinZ and range).
     """
     depth = np.asarray(depth_hw, dtype=np.float32)
     if depth.ndim != 2:
         raise ValueError(f"expected an (H, W) depth image, got shape {depth.shape}")
-    valid = np.isfinite(depth) & (depth > 0.0)
-    work = np.where(valid, depth, np.inf).astype(np.float32, copy=False)
+    # NaN and non-positive readings become +inf ("no data"); +inf stays, so a min over a block sees only
+    # valid returns (one pass instead of isfinite, compare, where).
+    if valid_range is None:
+        work = np.where(depth > 0.0, depth, np.float32(np.inf))
+    else:
+        lo, hi = valid_range
+        if not lo > 0.0:
+            raise ValueError(f"valid_range starts at {lo}: it must exclude 0 (no data)")
+        work = np.where((depth >= lo) & (depth <= hi), depth, np.float32(np.inf))
+    (height, width), (out_h, out_w) = depth.shape, out_hw
+    if out_h <= height and out_w <= width and height % out_h == 0 and width % out_w == 0:
+        # Equal blocks (e.g. 384x640 -> 48x80): a reshape and one reduction, several times faster.
+        # Rows first, then columns: two contiguous reductions (one over both axes at once is 6x slower).
+        rows_min = work.reshape(out_h, height // out_h, width).min(axis=1)
+        pooled = rows_min.reshape(out_h, out_w, width // out_w).min(axis=2)
+        pooled[np.isinf(pooled)] = 0.0
+        return pooled
     rows = _block_starts(depth.shape[0], out_hw[0])
     cols = _block_starts(depth.shape[1], out_hw[1])
     pooled = np.minimum.reduceat(np.minimum.reduceat(work, rows, axis=0), cols, axis=1)

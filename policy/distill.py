@@ -65,7 +65,9 @@ def teacher_for(env, fov_aware: bool = False) -> PrivilegedTeacher:
     fast = env.scenario.obstacles.speed_max_mps > 0.5
     config = TeacherConfig(horizon_s=2.5, uncertainty_mps=0.1) if fast else TeacherConfig()
     if fov_aware:
-        config = replace(config, fov_deg=env.camera.hfov_deg)
+        # What one depth frame and the action history can explain: obstacles seen lately, where they stand
+        # (not how they move, except for fast walkers, who must be led), and keeping the way it turns.
+        config = replace(config, fov_deg=env.camera.hfov_deg, use_velocity=fast, turn_consistency_weight=0.2)
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
 

@@ -125,6 +125,14 @@ def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool]) ->
     from sim.env import CrowdNavEnv
 
     scenario, controller_spec, env_kwargs, indices, seed, record_first, supervised = args
+    if supervised:
+        from dataclasses import replace
+
+        from safety.rules import DEFAULT_LIMITS
+
+        # As `sanav sim`'s world: success is the supervisor's to judge, from its sensors (collisions and the
+        # timeout stay physical).
+        env_kwargs = {**env_kwargs, "limits": replace(DEFAULT_LIMITS, success_gap_m=-1.0)}
     env = CrowdNavEnv(scenario=scenario, **env_kwargs)
     controller = make_controller(controller_spec)
     if supervised:

@@ -159,5 +159,4 @@ def policy_depth(
         top = (rows_needed - height) // 2
         padded[top : top + height] = depth
         depth = padded
-    banded = np.where((depth >= min_z_m) & (depth <= max_z_m), depth, np.float32(0.0))
-    return min_pool_depth(banded, (spec.depth_height, spec.depth_width))
+    return min_pool_depth(depth, (spec.depth_height, spec.depth_width), valid_range=(min_z_m, max_z_m))

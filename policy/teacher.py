@@ -39,6 +39,13 @@ class TeacherConfig:
     """
     memory_s: float = 1.5
     view_range_m: float = 8.0
+    turn_consistency_weight: float = 0.0
+    """Penalty on turning differently from the robot's present yaw rate (per full range of w). Where two ways
+    round score alike, the label then follows the way the robot already turns, which the student can read
+    from its action history; without it, near-ties flip and regression averages them into straight ahead."""
+    use_velocity: bool = True
+    """False: plan as if obstacles stood still (the berth still grows with look-ahead), as a student that sees
+    one depth frame must."""
 
 
 class PrivilegedTeacher:
@@ -102,7 +109,7 @@ class PrivilegedTeacher:
         gap = np.full(path.shape[:2], np.inf)
         usable = self.visible_obstacles(state)
         if usable.any():
-            xy, vel = state["obstacle_xy"][usable], state["obstacle_vel"][usable]
+            xy, vel = state["obstacle_xy"][usable], state["obstacle_vel"][usable] * float(cfg.use_velocity)
             future = xy[None, :, :] + self.times[:, None, None] * vel[None, :, :]
             d = np.linalg.norm(path[:, :, None, :] - future[None], axis=-1)  # (K, T, N)
             # Their velocities wander (Brownian): the further ahead, the wider the berth.
@@ -132,5 +139,8 @@ class PrivilegedTeacher:
             + cfg.clearance_weight * np.minimum(min_gap, cfg.clearance_cap_m)
             - cfg.heading_weight * heading_error / np.pi
         )
+        if cfg.turn_consistency_weight:
+            w_now = float(state["robot_twist"][-1])  # (v, lateral, w)
+            score = score - cfg.turn_consistency_weight * np.abs(self.candidates[:, 1] - w_now) / (2 * W_MAX_RADPS)
         score = np.where(min_gap < cfg.safety_gap_m, -1e6 + min_gap, score)
         return self.candidates[int(np.argmax(score))].astype(np.float32)

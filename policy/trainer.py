@@ -352,3 +352,53 @@ def plot_learning_curve(run_dir: Path, out: Path) -> Path | None:
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def plot_runs(runs: list[tuple[str, Path]], out: Path) -> Path:
+    """The ablation figure: each run's evaluated success against wall-clock (RL runs and distillation alike),
+    and the RL runs' rolling training success against environment steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8))
+    for label, run_dir in runs:
+        run_dir = Path(run_dir)
+        evals = _read_csv(run_dir / "eval_log.csv")
+        if evals:
+            ax1.plot([float(r["wall_clock_s"]) / 60 for r in evals], [float(r["success_rate"]) for r in evals],
+                     "o-", ms=3, label=label)
+        rounds = _read_csv(run_dir / "distill_log.csv")
+        if rounds:
+            key = next(k for k in rounds[0] if k.startswith("eval_success_"))
+            ax1.plot([float(r["wall_clock_s"]) / 60 for r in rounds], [float(r[key]) for r in rounds], "s-", ms=3,
+                     label=f"{label} ({key.removeprefix('eval_success_')})")
+        train = _read_csv(run_dir / "train_log.csv")
+        if train:
+            steps = np.array([int(r["env_steps"]) for r in train]) if "env_steps" in train[0] else np.arange(len(train))
+            success = np.array([r["outcome"] == "success" for r in train], float)
+            k = max(1, min(100, len(train) // 10))
+            ax2.plot(steps[k - 1 :], np.convolve(success, np.ones(k) / k, "valid"), label=f"{label} (mean of {k})")
+    ax1.set_xlabel("wall-clock (min, 2-core machine)")
+    ax1.set_ylabel("evaluated success rate")
+    ax1.set_ylim(-0.02, 1.02)
+    ax1.legend(fontsize=7)
+    ax2.set_xlabel("environment steps")
+    ax2.set_ylabel("training success (curriculum)")
+    ax2.set_ylim(-0.02, 1.02)
+    if ax2.lines:
+        ax2.legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

@@ -327,6 +327,23 @@ def distill(
     console.print(Distiller(cfg, run_dir).run())
 
 
+@app.command("plot-runs")
+def plot_runs_cmd(
+    runs: Annotated[list[str], typer.Argument(help="LABEL=RUN_DIR pairs (train or distill run folders).")],
+    out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("out/runs.png"),
+) -> None:
+    """One figure of several runs: evaluated success against wall-clock, training success against steps."""
+    from policy.trainer import plot_runs
+
+    pairs = []
+    for item in runs:
+        label, sep, folder = item.partition("=")
+        if not sep or not Path(folder).is_dir():
+            _fail(f"{item!r}: expected LABEL=RUN_DIR with an existing folder")
+        pairs.append((label, Path(folder)))
+    console.print(f"wrote {plot_runs(pairs, out)}")
+
+
 @app.command()
 def export(
     policy: Annotated[Path, typer.Argument(help="A san-td3 or td3 policy checkpoint.")],

@@ -111,3 +111,24 @@ def test_min_pool_keeps_a_thin_near_obstacle() -> None:
     depth[:, 400] = 0.5  # a one-pixel-wide pole
     pooled = min_pool_depth(depth, (48, 80))
     assert (pooled.min(axis=1) == 0.5).all()
+
+
+def test_min_pool_fast_path_matches_the_block_definition():
+    """Equal blocks take a reshape path; it must give exactly the per-block minimum of valid readings."""
+    from policy.cnn import min_pool_depth
+
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.1, 9.0, (96, 160)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = 0.0
+    depth[rng.random(depth.shape) < 0.05] = np.nan
+    depth[:2, :2] = 0.0  # one block with no valid reading at all
+    for valid_range in (None, (0.17, 8.0)):
+        pooled = min_pool_depth(depth, (48, 80), valid_range)
+        lo, hi = valid_range or (1e-30, np.inf)
+        expected = np.zeros((48, 80), np.float32)
+        for r in range(48):
+            for c in range(80):
+                block = depth[2 * r : 2 * r + 2, 2 * c : 2 * c + 2]
+                ok = block[(block >= lo) & (block <= hi)]
+                expected[r, c] = ok.min() if ok.size else 0.0
+        np.testing.assert_array_equal(pooled, expected)

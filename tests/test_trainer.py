@@ -101,3 +101,20 @@ def test_init_from_a_policy_copies_encoder_and_actor(tmp_path):
         theirs = getattr(source, name.removesuffix("_target")).state_dict()
         assert all(torch.equal(mine[k], theirs[k]) for k in mine), name
     assert load_agent(path)[0] == "san-td3"
+
+
+def test_plot_runs_draws_rl_and_distillation_logs(tmp_path):
+    """The ablation figure reads both log kinds: a trainer's eval/train CSVs and a distiller's rounds."""
+    from policy.trainer import plot_runs
+
+    rl, dagger = tmp_path / "rl", tmp_path / "dagger"
+    rl.mkdir()
+    dagger.mkdir()
+    (rl / "eval_log.csv").write_text("episode,env_steps,updates,success_rate,collision_rate,wall_clock_s\n"
+                                     "100,5000,2000,0.2,0.8,600\n200,10000,4500,0.4,0.6,1200\n")
+    (rl / "train_log.csv").write_text("episode,env_steps,return,outcome\n"
+                                      + "".join(f"{i},{50 * i},1.0,{'success' if i % 2 else 'timeout'}\n"
+                                                for i in range(40)))
+    (dagger / "distill_log.csv").write_text("round,eval_success_dynamic12,wall_clock_s\n0,0.5,300\n1,0.7,600\n")
+    out = plot_runs([("td3", rl), ("distilled", dagger)], tmp_path / "fig" / "runs.png")
+    assert out.is_file() and out.stat().st_size > 10_000
