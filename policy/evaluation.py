@@ -117,14 +117,14 @@ def run_episode(env, controller: Controller, index: int, seed: int, record: bool
             return EpisodeResult(index, seed, info["outcome"], info["episode_stats"], trajectory, obstacles, target_xy)
 
 
-def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool]) -> list[EpisodeResult]:
+def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool, bool]) -> list[EpisodeResult]:
     import torch
 
     torch.set_num_threads(1)
     import sim  # noqa: F401  (registers the env)
     from sim.env import CrowdNavEnv
 
-    scenario, controller_spec, env_kwargs, indices, seed, record_first, supervised = args
+    scenario, controller_spec, env_kwargs, indices, seed, record_first, supervised, pipeline = args
     if supervised:
         from dataclasses import replace
 
@@ -134,7 +134,12 @@ def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool]) ->
         # timeout stay physical).
         env_kwargs = {**env_kwargs, "limits": replace(DEFAULT_LIMITS, success_gap_m=-1.0)}
     env = CrowdNavEnv(scenario=scenario, **env_kwargs)
-    controller = make_controller(controller_spec)
+    if pipeline:
+        from policy.pipeline_eval import PipelineController
+
+        controller = PipelineController(controller_spec, seed=seed + indices[0])
+    else:
+        controller = make_controller(controller_spec)
     if supervised:
         from safety.sim_gate import SupervisedController
 
@@ -154,16 +159,19 @@ def evaluate(
     record_first: int = 0,
     progress: Callable[[int], None] | None = None,
     supervised: bool = False,
+    pipeline: bool = False,
 ) -> list[EpisodeResult]:
     """Run `episodes` episodes split over worker processes; results come back ordered by index.
 
-    `supervised` puts the safety supervisor between controller and env (safety.sim_gate), as in `sanav sim`.
+    `supervised` puts the safety supervisor between controller and env (safety.sim_gate), as in `sanav sim`;
+    `pipeline` runs the policy service's detector and observation builder on rendered frames instead of the
+    emulated detection (policy.pipeline_eval).
     """
     workers = max(1, min(workers or os.cpu_count() or 1, episodes))
     env_kwargs = env_kwargs or {}
     chunk = max(1, min(10, episodes // (workers * 4) or 1))
     jobs = [
-        (scenario, controller_spec, env_kwargs, list(range(i, min(i + chunk, episodes))), seed, record_first, supervised)
+        (scenario, controller_spec, env_kwargs, list(range(i, min(i + chunk, episodes))), seed, record_first, supervised, pipeline)
         for i in range(0, episodes, chunk)
     ]
     results: list[EpisodeResult] = []

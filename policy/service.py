@@ -331,15 +331,24 @@ class FrameBuffer:
         self._colour: deque[tuple[Image, float]] = deque(maxlen=keep)
         self._depth: deque[tuple[Image, float]] = deque(maxlen=keep)
         self._lock = threading.Lock()
+        self._arrived = threading.Event()
         self._monotonic = monotonic
 
     def put_colour(self, image: Image) -> None:
         with self._lock:
             self._colour.append((image, self._monotonic()))
+        self._arrived.set()
 
     def put_depth(self, image: Image) -> None:
         with self._lock:
             self._depth.append((image, self._monotonic()))
+        self._arrived.set()
+
+    def wait_for_frame(self, timeout_s: float) -> bool:
+        """Block until a frame arrives (True) or `timeout_s` passes (False); for the control loop's thread."""
+        arrived = self._arrived.wait(timeout_s)
+        self._arrived.clear()
+        return arrived
 
     def _newest_complete(self, tolerance_s: float) -> tuple[Image, float, Image, float] | None:
         """The newest colour frame that has a depth frame within `tolerance_s` of it in capture time.
@@ -362,6 +371,11 @@ class FrameBuffer:
         """When the newest complete pair became complete (the later arrival; monotonic), or None."""
         pair = self._newest_complete(tolerance_s)
         return None if pair is None else max(pair[1], pair[3])
+
+    def newest_pair_capture_s(self, tolerance_s: float) -> float | None:
+        """Capture time (the colour frame's stamp, seconds) of the newest complete pair, or None."""
+        pair = self._newest_complete(tolerance_s)
+        return None if pair is None else pair[0].stamp_ns * 1e-9
 
     def newest_pair(self, now_s: float, max_age_s: float, tolerance_s: float) -> tuple[Image, Image] | str:
         """The newest complete (colour, depth) pair, or why there is none: missing, stale or unpaired."""
@@ -395,10 +409,11 @@ or reporting the camera missing or stale)."""
 
 def control_due(now_s: float, last_step_s: float, last_frame_at_s: float, newest_frame_at_s: float | None,
                 period_s: float) -> bool:
-    """Frame-triggered control: step on a new enough frame, or late without one (all on one monotonic clock).
+    """Frame-triggered control: step on a new enough frame, or late without one.
 
-    Measuring from the previous step's *frame arrival*, not the step itself, keeps the poll's delay from
-    adding up into the phase.
+    `now_s` and `last_step_s` are on the node's monotonic clock; the frame times are capture times (stamps),
+    compared only with each other. Measuring from the previous step's *frame*, not the step itself, keeps
+    the poll's delay from adding up into the phase.
     """
     if now_s - last_step_s >= LATE_FRACTION * period_s:
         return True
@@ -475,14 +490,21 @@ class PolicyServiceNode(Node):
         core = self.core
         assert core is not None, "setup() first"
         now_s = time.monotonic()
-        newest_at = self.frames.newest_pair_arrival(self.settings.pair_tolerance_s)
-        if self.settings.trigger == "frame" and not control_due(
-            now_s, self._last_step_s, self._last_frame_at_s, newest_at, self.control_period_s
-        ):
-            return
+        # Frames are told apart by capture time, which has no transport jitter: with arrival times, a late
+        # frame followed by a prompt one looked too close together and the second waited a whole period.
+        newest_at = self.frames.newest_pair_capture_s(self.settings.pair_tolerance_s)
+        if self.settings.trigger == "frame":
+            while not control_due(now_s, self._last_step_s, self._last_frame_at_s, newest_at, self.control_period_s):
+                # Wait for the next frame within this poll rather than until the next poll: the frame's
+                # wait for the policy drops from up to a poll period to the wake-up time.
+                budget = ctx.schedule.next_due_s - now_s - 0.001 if ctx.schedule is not None else 0.0
+                if budget <= 0.0 or not self.frames.wait_for_frame(budget):
+                    return
+                now_s = time.monotonic()
+                newest_at = self.frames.newest_pair_capture_s(self.settings.pair_tolerance_s)
         self._last_step_s = now_s
         if newest_at is not None:
-            self._last_frame_at_s = newest_at  # used or not (stale): it must not trigger again
+            self._last_frame_at_s = newest_at  # capture time; used or not (stale), it must not trigger again
         self.counts["steps"] += 1
         with self._episode_lock:
             reset, self._reset_pending = self._reset_pending, False

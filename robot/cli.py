@@ -168,6 +168,7 @@ def eval_cmd(
     noise: Annotated[bool, typer.Option(help="D435 depth noise and holes on/off.")] = True,
     latency: Annotated[float, typer.Option(help="Actuation latency in seconds (robustness rows).")] = 0.0,
     supervisor: Annotated[bool, typer.Option(help="Gate commands through the safety supervisor, as `sanav sim` does.")] = False,
+    pipeline: Annotated[bool, typer.Option(help="Cone detector on rendered frames, as the policy service (slower).")] = False,
 ) -> None:
     """Fast in-process benchmark of a controller on a scenario."""
     from tqdm import tqdm
@@ -196,11 +197,13 @@ def eval_cmd(
         results = evaluate(
             scenario, policy, episodes, seed=seed, workers=workers, env_kwargs=env_kwargs,
             record_first=plot_episodes if plot else 0, progress=bar.update, supervised=supervisor,
+            pipeline=pipeline,
         )
     summary = summarise(results, scenario, policy, seed)
     summary["noise"] = noise
     summary["actuation_latency_s"] = latency
     summary["supervisor"] = supervisor
+    summary["pipeline"] = pipeline
     console.print(_summary_table(summary))
     if json_path:
         write_json(summary, json_path)

@@ -6,6 +6,7 @@ set -euo pipefail
 hours=${1:?usage: scripts/ablation.sh HOURS [EPISODES]}
 episodes=${2:-200}
 cd "$(dirname "$0")/.."
+sanav() { if [[ -x .venv/bin/sanav ]]; then .venv/bin/sanav "$@"; else command sanav "$@"; fi; }
 for algo in san-td3 td3 dqn-san; do
   run="runs/ablation_${algo}"
   resume=()

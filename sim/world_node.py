@@ -258,6 +258,9 @@ class CameraWorker:
     never touches the world the loop thread steps. A snapshot offered while a frame renders replaces the
     waiting one (counted in `replaced`): the camera always shows the newest state. Errors are counted and
     logged once; the thread goes on, and a camera that never renders shows as silent streams downstream.
+
+    With the analytic colour path (a few ms a frame) it renders in the caller's thread instead
+    (`synchronous`): a second thread would only add the wait for the GIL to the frame's latency.
     """
 
     def __init__(
@@ -269,10 +272,13 @@ class CameraWorker:
         info_period_s: float,
         rng: np.random.Generator,
         colour_backend: str = "prism",
+        synchronous: bool | None = None,
     ) -> None:
         self.color, self.depth, self.info = color, depth, info
         self.camera = camera
         self.colour_backend = colour_backend
+        self.synchronous = colour_backend == "prism" if synchronous is None else synchronous
+        self._world: World | None = None
         self.info_period_s = info_period_s
         self.rng = rng
         self.frames = 0
@@ -286,9 +292,13 @@ class CameraWorker:
         self._thread = threading.Thread(target=self._run, name="sim-camera", daemon=True)
 
     def start(self) -> None:
-        self._thread.start()
+        if not self.synchronous:
+            self._thread.start()
 
     def offer(self, snapshot: WorldSnapshot) -> None:
+        if self.synchronous:
+            self._render_guarded(snapshot)
+            return
         with self._wake:
             if self._slot is not None:
                 self.replaced += 1
@@ -301,6 +311,8 @@ class CameraWorker:
             self._wake.notify()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
+        if self.synchronous:
+            self._close_world()
 
     def _next(self) -> WorldSnapshot | None:
         with self._wake:
@@ -312,24 +324,28 @@ class CameraWorker:
             return snapshot
 
     def _run(self) -> None:
-        world: World | None = None
         try:
             while (snapshot := self._next()) is not None:
-                try:
-                    if world is None or world.scenario != snapshot.scenario or (
-                        world.max_obstacles != snapshot.max_obstacles
-                    ):
-                        if world is not None:
-                            world.close()
-                        world = World(snapshot.scenario, max_obstacles=snapshot.max_obstacles)
-                    self._render(world, snapshot)
-                except Exception:
-                    self.errors += 1
-                    if self.errors == 1:
-                        log.exception("sim_world: camera frame failed (further failures are only counted)")
+                self._render_guarded(snapshot)
         finally:
-            if world is not None:
-                world.close()
+            self._close_world()
+
+    def _render_guarded(self, snapshot: WorldSnapshot) -> None:
+        try:
+            world = self._world
+            if world is None or world.scenario != snapshot.scenario or world.max_obstacles != snapshot.max_obstacles:
+                self._close_world()
+                world = self._world = World(snapshot.scenario, max_obstacles=snapshot.max_obstacles)
+            self._render(world, snapshot)
+        except Exception:
+            self.errors += 1
+            if self.errors == 1:
+                log.exception("sim_world: camera frame failed (further failures are only counted)")
+
+    def _close_world(self) -> None:
+        if self._world is not None:
+            self._world.close()
+            self._world = None
 
     def _render(self, world: World, snapshot: WorldSnapshot) -> None:
         started = time.monotonic()

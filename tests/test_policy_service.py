@@ -192,6 +192,11 @@ def test_frame_triggered_control_steps() -> None:
     jitter = np.random.default_rng(1).uniform(0.0, 0.016, 21)
     jitter[0] = 0.0
     assert frame_steps(list(np.arange(21) / 10 + jitter)) == list(range(21)), "10 Hz with 16 ms jitter: each"
+    # The node passes capture stamps, not arrivals: a 10 Hz camera's stamps are exact however late frames
+    # arrive, so a late frame followed by a prompt one (arrivals 60 ms apart) still both step.
+    arrivals = np.arange(21) / 10 + np.where(np.arange(21) % 2, 0.0, 0.04)
+    assert frame_steps(list(arrivals)) != list(range(21)), "arrival times would drop frames"
+    assert frame_steps(list(np.arange(21) / 10)) == list(range(21))
     # No new frame: a step anyway after 1.5 periods (it reuses the frame, or reports it stale).
     assert not control_due(0.14, 0.0, 0.0, 0.0, 0.1) and control_due(0.151, 0.0, 0.0, 0.0, 0.1)
     assert control_due(0.0, -math.inf, -math.inf, None, 0.1), "the first step at once"

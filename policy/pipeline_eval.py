@@ -1,0 +1,58 @@
+"""The deployed perception pipeline inside the in-process evaluation loop: `sanav eval --pipeline`.
+
+Training and the plain harness read the target from the emulated detection (geometry, `sim.detection_emulation`),
+which the stack never sees: there, the policy service runs the cone detector on the camera's colour frame and
+builds the SAN's histories from its readings. This controller does exactly what the service does, with the same
+`PolicyCore` (detector, target depth from the full-resolution depth, observation builder, policy), on the
+frames the sim world node would publish (analytic colour and D435-model depth at the sim profile's 640x480).
+Only transport and real-time pacing are left out, so `sanav eval --pipeline --supervisor` is the in-process
+twin of `sanav sim`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robot.messages import Image
+from sim.d435 import D435Config, apply_depth_model
+
+SIM_CAMERA = D435Config(width=640, height=480)
+"""The sim profile's camera ([nodes.sim_world] width, height)."""
+
+
+class PipelineController:
+    """Renders the camera frames from the env's world and runs the policy service's core on them."""
+
+    def __init__(self, policy: str, camera: D435Config = SIM_CAMERA, seed: int = 0) -> None:
+        from policy.detection.cone import ConeDetector
+        from policy.service import PolicyCore, load_runner
+
+        self.core = PolicyCore(load_runner("scripted" if policy == "scripted" else policy), ConeDetector())
+        self.name = f"{self.core.runner.name}+pipeline"
+        self.camera = camera
+        self.env = None
+        self._seed = seed
+        self._episodes = 0
+        self._rng = np.random.default_rng(seed)
+        self._stamp_ns = 0
+
+    def bind(self, env) -> None:
+        self.env = env
+
+    def reset(self) -> None:
+        self.core.reset()
+        # The depth model's noise draws from its own stream, so the env's episode stays the same.
+        self._rng = np.random.default_rng((self._seed, self._episodes))
+        self._episodes += 1
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self.env is None:
+            raise RuntimeError("PipelineController needs bind(env) before act()")
+        from sim.world_node import depth_to_z16
+
+        rgb, clean, _label, _visible = self.env.world.camera_frames(self.camera)
+        depth = depth_to_z16(apply_depth_model(clean, self.camera, self._rng))
+        self._stamp_ns += 100_000_000
+        colour_image = Image.from_array(rgb, "rgb8", stamp_ns=self._stamp_ns, frame_id="camera")
+        depth_image = Image.from_array(depth, "z16", stamp_ns=self._stamp_ns, frame_id="camera")
+        return np.asarray(self.core.tick(colour_image, depth_image).action, np.float32)
