@@ -1,0 +1,40 @@
+"""`sanav eval --pipeline`: the policy service's core (cone detector, histories) on frames rendered in-process."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from policy.evaluation import evaluate
+from policy.pipeline_eval import PipelineController
+from robot.messages import Image
+from sim.d435 import apply_depth_model
+from sim.env import CrowdNavEnv
+from sim.observation import TARGET_U, TARGET_VISIBLE
+from sim.world_node import depth_to_z16
+
+
+def test_detector_reading_matches_the_emulation_on_clear_views() -> None:
+    """Where the emulated detection sees the cone, the service's detector on the rendered frame sees it too,
+    at the same place in the observation's coordinates."""
+    env = CrowdNavEnv(scenario="static4")
+    controller = PipelineController("scripted")
+    compared = 0
+    for seed in range(40):
+        obs, _info = env.reset(seed=seed)
+        controller.reset()
+        rgb, clean, _label, _visible = env.world.camera_frames(controller.camera)
+        depth = depth_to_z16(apply_depth_model(clean, controller.camera, np.random.default_rng(0)))
+        out = controller.core.tick(Image.from_array(rgb, "rgb8", stamp_ns=1, frame_id="camera"),
+                                   Image.from_array(depth, "z16", stamp_ns=1, frame_id="camera"))
+        if obs["target"][TARGET_VISIBLE] > 0.5:
+            assert out.reading.visible
+            assert abs(out.reading.u - obs["target"][TARGET_U]) < 0.03
+            compared += 1
+    assert compared >= 4
+
+
+def test_pipeline_episodes_run_with_fixed_seeds() -> None:
+    results = evaluate("static4", "scripted", 2, seed=3, workers=1, pipeline=True, supervised=True)
+    assert [r.seed for r in results] == [3, 4]
+    assert all(r.outcome in ("success", "collision_obstacle", "collision_wall", "timeout") for r in results)
+    assert all(r.stats["time_s"] > 0 for r in results)
