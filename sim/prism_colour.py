@@ -116,7 +116,7 @@ class ColourPainter:
             cls[block][mask] = 4
             cone = scene.cone
             slope = cone.radius / math.hypot(cone.radius, cone.height)
-            t = frame.depth[block]
+            t = np.where(mask, frame.depth[block], 0.0)  # only the cone's pixels; others may be inf
             dx, dy = dir_x[block[1]][None, :], dir_y[block[1]][None, :]
             nx, ny = cam_x + t * dx - cone.base_xy[0], cam_y + t * dy - cone.base_xy[1]
             facing = -(nx * dx + ny * dy) / np.maximum(np.hypot(nx, ny), 1e-6) * self.inv_norm[block]
