@@ -3,9 +3,11 @@
 Provenance timestamps make it exact: the policy service stamps each proposal with the capture time of the
 colour frame it came from, and the safety node stamps a command it passes with the same time. A listener in
 the base's place then reads, for the first `cmd/safe` carrying each frame's stamp, the age of that picture.
-In the sim profile the frame's stamp is the world state it shows, so the renderer's 40-60 ms per frame is
-part of the figure; on the robot the stamp is the camera's exposure time. Deadline share:
-the policy proposals published within one control period (0.1 s) of their frame.
+In the sim profile the frame's stamp is the world state it shows, so the world's render and depth model
+(about 5 ms alone, 15-25 ms among the other nodes on 2 cores) are part of the figure; on the robot the
+stamp is the camera's exposure time. Deadline share:
+the policy proposals published within one control period (0.1 s) of their frame. `stages_ms` splits the
+figure: camera (stamp to arrival at the policy), policy (arrival to proposal), safety (proposal to base).
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
     policy_ms: list[float] = []
 
     seen: set[int] = set()
+    stages: dict[str, list[float]] = {"camera": [], "policy": []}
+    policy_recv: dict[int, int] = {}
 
     def on_safe(msg: VelocityCommand) -> None:
         # The safety node repeats the newest passed command every 20 ms tick with the same frame stamp;
@@ -36,16 +40,30 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
             with lock:
                 seen.add(msg.stamp_ns)
                 safe_ms.append((msg.recv_ns - msg.stamp_ns) / 1e6)
+                proposed = policy_recv.pop(msg.stamp_ns, None)
+                if proposed is not None:
+                    stages.setdefault("safety", []).append((msg.recv_ns - proposed) / 1e6)
 
     def on_policy(msg: VelocityCommand) -> None:
         with lock:
             policy_ms.append((msg.recv_ns - msg.stamp_ns) / 1e6)
+            policy_recv[msg.stamp_ns] = msg.recv_ns
+            if len(policy_recv) > 1000:
+                policy_recv.pop(next(iter(policy_recv)))
+
+    def on_debug(msg) -> None:
+        values = msg.values
+        if "transport_ms" in values and "latency_ms" in values:
+            with lock:
+                stages["camera"].append(values["transport_ms"])
+                stages["policy"].append(values["latency_ms"] - values["transport_ms"])
 
     stack = Stack(scenario, policy)
     try:
         stack.start()
         subs = [subscribe(stack.session, topics.CMD_SAFE, ROBOT, on_safe),
-                subscribe(stack.session, topics.CMD_POLICY, ROBOT, on_policy)]
+                subscribe(stack.session, topics.CMD_POLICY, ROBOT, on_policy),
+                subscribe(stack.session, topics.DEBUG_POLICY, ROBOT, on_debug)]
         records = stack.run_episodes(episodes, seed)
         for sub in subs:
             sub.undeclare()
@@ -63,4 +81,8 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
             "frame_to_safe_ms": {"p50": pct(safe_ms, 50), "p99": pct(safe_ms, 99), "n": len(safe_ms)},
             "frame_to_policy_ms": {"p50": pct(policy_ms, 50), "p99": pct(policy_ms, 99), "n": len(policy_ms)},
             "policy_deadline_met_share": on_time / len(policy_ms) if policy_ms else None,
+            # Where the time goes: the frame's stamp to its arrival at the policy (in the sim: the world's
+            # render and depth model, then transport), arrival to the published proposal (wait, detector,
+            # observation, actor), proposal to the safe command at the base (the safety hop).
+            "stages_ms": {name: {"p50": pct(v, 50), "p99": pct(v, 99)} for name, v in stages.items()},
         }

@@ -94,3 +94,8 @@ def test_commands_carry_the_frame_stamp_through_policy_and_safety():
     # A command is younger at the policy than at the base, and never older than its frame could be.
     assert 0.0 < proposals["p50"] <= safe["p50"] < 1000.0
     assert 0.0 <= result["policy_deadline_met_share"] <= 1.0
+    stages = result["stages_ms"]
+    assert set(stages) == {"camera", "policy", "safety"}
+    # The stages split the figure: each is positive and their medians add up to no more than the whole.
+    assert all(stage["p50"] is not None and stage["p50"] > 0.0 for stage in stages.values())
+    assert stages["camera"]["p50"] + stages["policy"]["p50"] <= proposals["p99"] + 1.0
