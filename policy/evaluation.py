@@ -117,14 +117,14 @@ def run_episode(env, controller: Controller, index: int, seed: int, record: bool
             return EpisodeResult(index, seed, info["outcome"], info["episode_stats"], trajectory, obstacles, target_xy)
 
 
-def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool, bool]) -> list[EpisodeResult]:
+def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool, bool, float]) -> list[EpisodeResult]:
     import torch
 
     torch.set_num_threads(1)
     import sim  # noqa: F401  (registers the env)
     from sim.env import CrowdNavEnv
 
-    scenario, controller_spec, env_kwargs, indices, seed, record_first, supervised, pipeline = args
+    scenario, controller_spec, env_kwargs, indices, seed, record_first, supervised, pipeline, proposal_latency_s = args
     if supervised:
         from dataclasses import replace
 
@@ -143,7 +143,7 @@ def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool, boo
     if supervised:
         from safety.sim_gate import SupervisedController
 
-        controller = SupervisedController(controller, seed=seed + indices[0])
+        controller = SupervisedController(controller, seed=seed + indices[0], proposal_latency_s=proposal_latency_s)
     out = [run_episode(env, controller, i, seed + i, record=i < record_first) for i in indices]
     env.close()
     return out
@@ -160,18 +160,21 @@ def evaluate(
     progress: Callable[[int], None] | None = None,
     supervised: bool = False,
     pipeline: bool = False,
+    proposal_latency_s: float = 0.0,
 ) -> list[EpisodeResult]:
     """Run `episodes` episodes split over worker processes; results come back ordered by index.
 
     `supervised` puts the safety supervisor between controller and env (safety.sim_gate), as in `sanav sim`;
     `pipeline` runs the policy service's detector and observation builder on rendered frames instead of the
-    emulated detection (policy.pipeline_eval).
+    emulated detection (policy.pipeline_eval); `proposal_latency_s` (with `supervised`) is how long after its
+    frame a proposal reaches the gate, as measured in the stack (`sanav bench stack`).
     """
     workers = max(1, min(workers or os.cpu_count() or 1, episodes))
     env_kwargs = env_kwargs or {}
     chunk = max(1, min(10, episodes // (workers * 4) or 1))
     jobs = [
-        (scenario, controller_spec, env_kwargs, list(range(i, min(i + chunk, episodes))), seed, record_first, supervised, pipeline)
+        (scenario, controller_spec, env_kwargs, list(range(i, min(i + chunk, episodes))), seed, record_first, supervised, pipeline,
+         proposal_latency_s)
         for i in range(0, episodes, chunk)
     ]
     results: list[EpisodeResult] = []

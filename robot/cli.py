@@ -169,6 +169,7 @@ def eval_cmd(
     latency: Annotated[float, typer.Option(help="Actuation latency in seconds (robustness rows).")] = 0.0,
     supervisor: Annotated[bool, typer.Option(help="Gate commands through the safety supervisor, as `sanav sim` does.")] = False,
     pipeline: Annotated[bool, typer.Option(help="Cone detector on rendered frames, as the policy service (slower).")] = False,
+    proposal_latency: Annotated[float, typer.Option(help="With --supervisor: seconds from frame to the proposal at the gate.")] = 0.0,
 ) -> None:
     """Fast in-process benchmark of a controller on a scenario."""
     from tqdm import tqdm
@@ -197,13 +198,14 @@ def eval_cmd(
         results = evaluate(
             scenario, policy, episodes, seed=seed, workers=workers, env_kwargs=env_kwargs,
             record_first=plot_episodes if plot else 0, progress=bar.update, supervised=supervisor,
-            pipeline=pipeline,
+            pipeline=pipeline, proposal_latency_s=proposal_latency,
         )
     summary = summarise(results, scenario, policy, seed)
     summary["noise"] = noise
     summary["actuation_latency_s"] = latency
     summary["supervisor"] = supervisor
     summary["pipeline"] = pipeline
+    summary["proposal_latency_s"] = proposal_latency if supervisor else None
     console.print(_summary_table(summary))
     if json_path:
         write_json(summary, json_path)

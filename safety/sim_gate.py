@@ -31,7 +31,11 @@ def sim_profile_supervisor_config() -> SupervisorConfig:
 class SupervisedController:
     """A controller whose commands pass through the safety supervisor before they reach the env."""
 
-    def __init__(self, inner, config: SupervisorConfig | None = None, seed: int = 0) -> None:
+    def __init__(self, inner, config: SupervisorConfig | None = None, seed: int = 0,
+                 proposal_latency_s: float = 0.0) -> None:
+        if not 0.0 <= proposal_latency_s < CONTROL_PERIOD_S:
+            raise ValueError(f"proposal_latency_s {proposal_latency_s}: expected [0, {CONTROL_PERIOD_S})")
+        self.proposal_latency_s = proposal_latency_s
         self.inner = inner
         self.name = f"{inner.name}+supervisor"
         self.config = config or sim_profile_supervisor_config()
@@ -81,8 +85,20 @@ class SupervisedController:
         x, y, yaw = self.env.odometry_pose
         sup.on_odometry_pose(now, float(x), float(y), float(yaw))
         proposal = np.asarray(self.inner.act(obs), dtype=np.float32)
-        sup.on_policy_command(now, float(proposal[0]), float(proposal[1]))
-        result = sup.tick(now)
+        # As in the stack: the gate ticks at its own rate through the period; the proposal reaches it
+        # `proposal_latency_s` after the frame, and the base takes the gate's output at the next world step.
+        arrives = now + self.proposal_latency_s
+        ticks = max(1, round(CONTROL_PERIOD_S / self.config.tick_period_s))
+        fed = False
+        for j in range(ticks + 1):
+            at = now + j * CONTROL_PERIOD_S / ticks
+            if not fed and at + 1e-12 >= arrives:
+                sup.on_policy_command(arrives, float(proposal[0]), float(proposal[1]))
+                fed = True
+            if j or not self.proposal_latency_s:
+                result = sup.tick(at)
+            if sup.state.is_terminal:
+                break
         self._now = now + CONTROL_PERIOD_S
         safe = np.array([result.command.v_mps, result.command.w_radps], np.float32)
         if not np.allclose(safe, proposal, atol=1e-4):

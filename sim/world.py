@@ -64,7 +64,8 @@ class WorldConfig:
     """Relative standard deviation of each wheel's speed reading."""
     ultrasonic_noise_m: float = 0.003
     actuation_latency_s: float = 0.0
-    """Delay between a command and the base acting on it (robustness runs use 0.1 s)."""
+    """Delay between a command and the base acting on it, in physics steps (0.02 s): robustness runs use 0.1 s,
+    and 0.04-0.06 s models the simulated stack's frame-to-base latency."""
 
 
 @dataclass
@@ -263,17 +264,22 @@ class World:
         target_cmd = np.array(
             [np.clip(action[0], V_MIN_MPS, V_MAX_MPS), np.clip(action[1], -W_MAX_RADPS, W_MAX_RADPS)]
         )
-        delay_steps = round(cfg.actuation_latency_s / CONTROL_PERIOD_S)
+        # Latency in physics steps: the first `late` substeps of this period still track the command of
+        # `periods + 1` periods ago, the rest the one of `periods` ago (zero before the episode had any).
+        periods, late = divmod(round(cfg.actuation_latency_s / PHYSICS_TIMESTEP_S), self.substeps)
         self.pending.append(target_cmd)
-        target_cmd = self.pending.pop(0) if len(self.pending) > delay_steps else np.zeros(2)
+        del self.pending[: max(0, len(self.pending) - (periods + 2))]
+        issued = [np.zeros(2)] * (periods + 2 - len(self.pending)) + self.pending  # oldest first
+        target_cmd, previous_cmd = issued[-1 - periods], issued[-2 - periods]
         h = PHYSICS_TIMESTEP_S
         dv_max, dw_max = cfg.accel.linear_mps2 * h, cfg.accel.angular_radps2 * h
         start = self.obstacle_xy
         qpos, ctrl = self.data.qpos, self.data.ctrl
         yaw_adr = int(self.qpos_adr[2])
         v, w = float(self.command[0]), float(self.command[1])
-        v_goal, w_goal = float(target_cmd[0]), float(target_cmd[1])
         for k in range(1, self.substeps + 1):
+            goal = previous_cmd if k <= late else target_cmd
+            v_goal, w_goal = float(goal[0]), float(goal[1])
             # Scalar maths in plain Python: numpy's per-call overhead dominates at this size.
             v += min(max(v_goal - v, -dv_max), dv_max)
             w += min(max(w_goal - w, -dw_max), dw_max)

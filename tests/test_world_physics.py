@@ -140,3 +140,21 @@ def test_env_odometry_drifts_but_tracks_ground_truth():
     error = np.hypot(*(info["odometry_pose"][:2] - info["robot_pose"][:2]))
     travelled = 0.4 * 30 * 0.1
     assert 0.0 < error < 0.05 * travelled, "2 % wheel noise: well under 5 % of the distance"
+
+
+@pytest.mark.parametrize(
+    ("latency_s", "expected_v"),
+    [(0.0, [0.15, 0.30]), (0.04, [0.09, 0.24]), (0.1, [0.0, 0.15]), (0.14, [0.0, 0.09])],
+)
+def test_actuation_latency_in_physics_steps(latency_s, expected_v):
+    """From rest, commanding 0.5 m/s: the base ramps at 1.5 m/s^2 (0.03 m/s per 0.02 s physics step) only once
+    the latency has passed; 0.04 s holds the old (zero) command for the first two of five substeps."""
+    from sim.world import WorldConfig
+
+    env = CrowdNavEnv(scenario="empty", world=WorldConfig(actuation_latency_s=latency_s))
+    env.reset(seed=0)
+    speeds = []
+    for _ in range(2):
+        env.world.step(np.array([0.5, 0.0]), env.world.obstacle_xy)
+        speeds.append(float(env.world.command[0]))
+    np.testing.assert_allclose(speeds, expected_v, atol=1e-9)
