@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from policy.evaluation import evaluate, run_episode
 from safety.sim_gate import SupervisedController, sim_profile_supervisor_config
@@ -66,3 +67,18 @@ def test_gating_never_shifts_the_episodes_the_env_draws() -> None:
         _obs, info = env.reset(seed=r.seed)
         assert r.outcome in ("success", "collision_obstacle", "collision_wall", "timeout")
         assert info["target_xy"] is not None
+
+
+def test_proposal_latency_shortens_the_ramp_within_the_period() -> None:
+    """The gate ramps toward a proposal only from its arrival, one 1.5 m/s^2 step per 20 ms tick: on time, six
+    ticks (the first one's step, then five through the period); 40 ms late, the four from 40 ms on."""
+    env = CrowdNavEnv(scenario="empty")
+    outputs = {}
+    for latency in (0.0, 0.04):
+        gated = SupervisedController(StraightAhead(), proposal_latency_s=latency)
+        obs, _info = env.reset(seed=SEED_INTO_A_WALL)
+        gated.bind(env)
+        gated.reset()
+        outputs[latency] = float(gated.act(obs)[0])
+    assert outputs[0.0] == pytest.approx(1.5 * 0.12, abs=1e-6)
+    assert outputs[0.04] == pytest.approx(1.5 * 0.08, abs=1e-6)
