@@ -127,6 +127,8 @@ def sim(
     import signal
 
     signal.signal(signal.SIGTERM, on_sigterm)
+    # Ctrl-C explicitly too: a shell starts background jobs with SIGINT ignored, and Python then leaves it so.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     code = 0
     try:
         stack.start()
