@@ -198,6 +198,7 @@ class Trainer:
                     self.state.updates += 1
                     update_debt -= 1.0
             if terminated or truncated:
+                self.state.wall_clock_s = base_clock + time.monotonic() - start  # the logs' clock is live
                 self._end_episode(info, episode_return)
                 episode_return = 0.0
                 obs, _ = self.env.reset(seed=int(self.rng.integers(1 << 31)))
@@ -361,25 +362,27 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def plot_runs(runs: list[tuple[str, Path]], out: Path) -> Path:
+def plot_runs(runs: list[tuple[str, Path] | tuple[str, Path, float]], out: Path) -> Path:
     """The ablation figure: each run's evaluated success against wall-clock (RL runs and distillation alike),
-    and the RL runs' rolling training success against environment steps."""
+    and the RL runs' rolling training success against environment steps. A third item per run shifts its
+    clock by that many minutes (a stage that started from an earlier run's result)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8))
-    for label, run_dir in runs:
+    for label, run_dir, *shift in runs:
         run_dir = Path(run_dir)
+        offset_min = float(shift[0]) if shift else 0.0
         evals = _read_csv(run_dir / "eval_log.csv")
         if evals:
-            ax1.plot([float(r["wall_clock_s"]) / 60 for r in evals], [float(r["success_rate"]) for r in evals],
+            ax1.plot([offset_min + float(r["wall_clock_s"]) / 60 for r in evals], [float(r["success_rate"]) for r in evals],
                      "o-", ms=3, label=label)
         rounds = _read_csv(run_dir / "distill_log.csv")
         if rounds:
             key = next(k for k in rounds[0] if k.startswith("eval_success_"))
-            ax1.plot([float(r["wall_clock_s"]) / 60 for r in rounds], [float(r[key]) for r in rounds], "s-", ms=3,
+            ax1.plot([offset_min + float(r["wall_clock_s"]) / 60 for r in rounds], [float(r[key]) for r in rounds], "s-", ms=3,
                      label=f"{label} ({key.removeprefix('eval_success_')})")
         train = _read_csv(run_dir / "train_log.csv")
         if train:

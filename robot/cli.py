@@ -336,7 +336,7 @@ def distill(
 
 @app.command("plot-runs")
 def plot_runs_cmd(
-    runs: Annotated[list[str], typer.Argument(help="LABEL=RUN_DIR pairs (train or distill run folders).")],
+    runs: Annotated[list[str], typer.Argument(help="LABEL=RUN_DIR[@MINUTES] (train or distill run folders; @ shifts the clock).")],
     out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("out/runs.png"),
 ) -> None:
     """One figure of several runs: evaluated success against wall-clock, training success against steps."""
@@ -344,10 +344,15 @@ def plot_runs_cmd(
 
     pairs = []
     for item in runs:
-        label, sep, folder = item.partition("=")
-        if not sep or not Path(folder).is_dir():
-            _fail(f"{item!r}: expected LABEL=RUN_DIR with an existing folder")
-        pairs.append((label, Path(folder)))
+        label, sep, rest = item.partition("=")
+        folder, at, shift = rest.partition("@")
+        try:
+            offset = float(shift) if at else 0.0
+        except ValueError:
+            offset = None
+        if not sep or not Path(folder).is_dir() or offset is None:
+            _fail(f"{item!r}: expected LABEL=RUN_DIR[@MINUTES] with an existing folder")
+        pairs.append((label, Path(folder), offset))
     console.print(f"wrote {plot_runs(pairs, out)}")
 
 
