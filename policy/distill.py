@@ -53,18 +53,24 @@ class DistillConfig:
     hours: float | None = None
     cnn: str = "default"
     fov_aware_teacher: bool = False
+    full_teacher_for_crossing: bool = False
+    """With fov_aware_teacher: scenarios whose obstacles cut across the path keep the full teacher."""
     init_from: str | None = None
     """A san-td3 checkpoint to start the student from (continues an earlier distillation)."""
 
 
-def teacher_for(env, fov_aware: bool = False) -> PrivilegedTeacher:
+def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
-    `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`).
+    `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
+    `full_for_crossing` keeps full information where obstacles cut across the path (crossing motions, or
+    fast walkers), whose students lost most to the limited teacher.
     """
-    fast = env.scenario.obstacles.speed_max_mps > 0.5
+    obstacles = env.scenario.obstacles
+    fast = obstacles.speed_max_mps > 0.5
+    crossing = fast or obstacles.motion in ("crossing", "ped_crossing")
     config = TeacherConfig(horizon_s=2.5, uncertainty_mps=0.1) if fast else TeacherConfig()
-    if fov_aware:
+    if fov_aware and not (full_for_crossing and crossing):
         # What one depth frame and the action history can explain: obstacles seen lately, where they stand
         # (not how they move, except for fast walkers, who must be led), and keeping the way it turns.
         config = replace(config, fov_deg=env.camera.hfov_deg, use_velocity=fast, turn_consistency_weight=0.2)
@@ -123,7 +129,8 @@ class Distiller:
         torch.set_num_threads(config.num_threads)
         self.rng = np.random.default_rng(config.seed)
         self.envs = {name: CrowdNavEnv(scenario=name) for name in config.scenarios}
-        self.teachers = {name: teacher_for(env, config.fov_aware_teacher) for name, env in self.envs.items()}
+        self.teachers = {name: teacher_for(env, config.fov_aware_teacher, config.full_teacher_for_crossing)
+                         for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
         if config.init_from:
             from policy.checkpoint import load_agent

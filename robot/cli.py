@@ -321,6 +321,7 @@ def distill(
     seed: Annotated[int, typer.Option()] = 0,
     num_threads: Annotated[int, typer.Option(help="torch threads (1 on a busy machine).")] = 1,
     fov_aware_teacher: Annotated[bool, typer.Option(help="Teacher plans only around obstacles the camera saw lately.")] = False,
+    full_teacher_for_crossing: Annotated[bool, typer.Option(help="With --fov-aware-teacher: full information where obstacles cross the path.")] = False,
     init_from: Annotated[Path | None, typer.Option(help="Start the student from this san-td3 checkpoint.")] = None,
     beta: Annotated[str | None, typer.Option(help="Teacher share per round, comma-separated (default 1,.5,.3,.2,.1).")] = None,
 ) -> None:
@@ -330,6 +331,7 @@ def distill(
     extra = {"beta_schedule": tuple(float(b) for b in beta.split(","))} if beta else {}
     cfg = DistillConfig(rounds=rounds, steps_per_round=steps_per_round, updates_per_round=updates_per_round,
                         hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
+                        full_teacher_for_crossing=full_teacher_for_crossing,
                         init_from=str(init_from) if init_from else None, **extra)
     console.print(Distiller(cfg, run_dir).run())
 

@@ -73,3 +73,16 @@ def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_awar
     resumed = Distiller(dataclasses.replace(config, init_from=str(tmp_path / "a" / "policy.pt")), tmp_path / "b")
     for a, b in zip(first.actor.parameters(), resumed.agent.actor.parameters(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_fov_aware_teacher_can_keep_full_information_where_obstacles_cross() -> None:
+    from policy.distill import teacher_for
+    from sim.env import CrowdNavEnv
+
+    crossing, brownian, room = (CrowdNavEnv(scenario=name) for name in ("crossing8", "dynamic8", "room_crossing"))
+    limited = teacher_for(crossing, True).config
+    assert limited.fov_deg is not None and not limited.use_velocity, "the shipped recipe: static assumption"
+    assert teacher_for(crossing, True, full_for_crossing=True).config.fov_deg is None
+    assert teacher_for(room, True, full_for_crossing=True).config.fov_deg is None
+    assert teacher_for(room, True).config.use_velocity, "fast walkers keep their velocity"
+    assert teacher_for(brownian, True, full_for_crossing=True).config.fov_deg is not None
