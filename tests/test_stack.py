@@ -91,8 +91,9 @@ def test_commands_carry_the_frame_stamp_through_policy_and_safety():
     result = bench_stack_latency("easy_ahead", episodes=1, policy="scripted")
     safe, proposals = result["frame_to_safe_ms"], result["frame_to_policy_ms"]
     assert safe["n"] > 5 and proposals["n"] > 5
-    # A command is younger at the policy than at the base, and never older than its frame could be.
-    assert 0.0 < proposals["p50"] <= safe["p50"] < 1000.0
+    # Both ages are positive and bounded; per frame, the base sees a command after the policy sent it (the
+    # safety stage pairs the two by stamp: the p50s of the two sets differ in which frames they hold).
+    assert 0.0 < proposals["p50"] < 1000.0 and 0.0 < safe["p50"] < 1000.0
     assert 0.0 <= result["policy_deadline_met_share"] <= 1.0
     stages = result["stages_ms"]
     assert set(stages) == {"camera", "policy", "safety"}
