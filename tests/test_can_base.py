@@ -7,6 +7,7 @@ so one tick is 2 pi r / 4096 = 5.0621e-5 m of wheel travel.
 from __future__ import annotations
 
 import math
+import time
 import uuid
 
 import can
@@ -464,3 +465,23 @@ def test_failed_send_is_a_fault():
     result = driver.spin_once()
     assert [e.fault for e in result.faults] == [Fault.BUS_IO] and "ENOBUFS" in result.faults[0].detail
     bus.shutdown()
+
+
+def test_frames_are_stamped_with_their_receive_time_not_the_read() -> None:
+    """A frame read 60 ms after it arrived is stamped 60 ms back, so odometry speed ignores read delays."""
+    from drivers.base.driver import MAX_RECEIVE_AGE_S
+
+    sender = can.Bus(interface="virtual", channel="stamp-test")
+    receiver = can.Bus(interface="virtual", channel="stamp-test")
+    try:
+        driver = BaseDriver(receiver)
+        sender.send(can.Message(arbitration_id=0x123, data=[1, 2]))
+        time.sleep(0.06)
+        msg = receiver.recv(0.5)
+        age = time.monotonic() - driver.receive_time(msg)
+        assert 0.05 <= age < 0.2
+        msg.timestamp = time.time() - 2 * MAX_RECEIVE_AGE_S  # an untrusted stamp: read time instead
+        assert time.monotonic() - driver.receive_time(msg) < 0.01
+    finally:
+        sender.shutdown()
+        receiver.shutdown()

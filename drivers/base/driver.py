@@ -94,6 +94,10 @@ def bus_condition(bus: can.BusABC) -> BusCondition:
     return BusCondition.ACTIVE
 
 
+MAX_RECEIVE_AGE_S = 0.5
+"""A bus stamp older than this (or in the future) is not trusted: a wall-clock step, or a stamp from elsewhere."""
+
+
 @dataclass
 class SpinResult:
     odometry: OdometryState | None = None
@@ -138,7 +142,7 @@ class BaseDriver:
 
     def spin_once(self, wait_s: float = 0.0) -> SpinResult:
         """Read what is waiting (the first read may wait up to `wait_s`), check the bus, send WHEEL_CMD if
-        its cycle is due. Each frame is stamped with the clock when it is read."""
+        its cycle is due. Each frame is stamped with its receive time (`receive_time`)."""
         result = SpinResult()
         timeout = max(wait_s, 0.0)
         for _ in range(MAX_FRAMES_PER_SPIN):
@@ -150,7 +154,7 @@ class BaseDriver:
             if msg is None:
                 break
             timeout = 0.0
-            odometry = self.handle_message(msg, self.clock())
+            odometry = self.handle_message(msg, self.receive_time(msg))
             if odometry is not None:
                 result.odometry = odometry
         now = self.clock()
@@ -167,6 +171,20 @@ class BaseDriver:
                 self._next_send = now + self._period
         result.faults = self.core.drain_events()
         return result
+
+    def receive_time(self, msg: can.Message) -> float:
+        """When the frame reached the host, on this driver's clock: the bus's own receive stamp (SocketCAN's
+        kernel time, python-can's on the virtual bus) moved onto the monotonic clock by its age, else now.
+
+        Stamping at read made odometry speed follow this process's scheduling: a read 20 ms late doubled one
+        interval's speed and halved the next."""
+        now = self.clock()
+        stamp = getattr(msg, "timestamp", 0.0) or 0.0
+        if self.clock is time.monotonic and stamp > 0.0:
+            age = time.time() - stamp
+            if 0.0 <= age < MAX_RECEIVE_AGE_S:
+                return now - age
+        return now
 
     def _send(self, output: WheelOutput, now: float) -> None:
         try:
