@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from robot.messages import Image
-from sim.d435 import D435Config, apply_depth_model
+from sim.d435 import D435Config
+from sim.world_node import camera_images
 
 SIM_CAMERA = D435Config(width=640, height=480)
 """The sim profile's camera ([nodes.sim_world] width, height)."""
@@ -27,7 +27,7 @@ class PipelineController:
         from policy.detection.cone import ConeDetector
         from policy.service import PolicyCore, load_runner
 
-        self.core = PolicyCore(load_runner("scripted" if policy == "scripted" else policy), ConeDetector())
+        self.core = PolicyCore(load_runner(policy), ConeDetector())
         self.name = f"{self.core.runner.name}+pipeline"
         self.camera = camera
         self.env = None
@@ -48,11 +48,6 @@ class PipelineController:
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         if self.env is None:
             raise RuntimeError("PipelineController needs bind(env) before act()")
-        from sim.world_node import depth_to_z16
-
-        rgb, clean, _label, _visible = self.env.world.camera_frames(self.camera)
-        depth = depth_to_z16(apply_depth_model(clean, self.camera, self._rng))
         self._stamp_ns += 100_000_000
-        colour_image = Image.from_array(rgb, "rgb8", stamp_ns=self._stamp_ns, frame_id="camera")
-        depth_image = Image.from_array(depth, "z16", stamp_ns=self._stamp_ns, frame_id="camera")
-        return np.asarray(self.core.tick(colour_image, depth_image).action, np.float32)
+        colour, depth = camera_images(self.env.world, self.camera, self._rng, self._stamp_ns)
+        return np.asarray(self.core.tick(colour, depth).action, np.float32)

@@ -74,7 +74,7 @@ class PrivilegedTeacher:
         n = len(state["obstacle_xy"])
         if self.config.fov_deg is None:
             return np.ones(n, bool)
-        if getattr(self, "_last_seen_s", None) is None or len(self._last_seen_s) != n:
+        if self._last_seen_s is None or len(self._last_seen_s) != n:
             self._last_seen_s = np.full(n, -np.inf)
             self._clock_s = 0.0
         x, y, yaw = state["robot_pose"]

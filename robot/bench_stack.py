@@ -4,9 +4,7 @@ Provenance timestamps make it exact: the policy service stamps each proposal wit
 colour frame it came from, and the safety node stamps a command it passes with the same time. A listener in
 the base's place then reads, for the first `cmd/safe` carrying each frame's stamp, the age of that picture.
 In the sim profile the frame's stamp is the world state it shows, so the world's render and depth model
-(about 5 ms alone, 15-25 ms among the other nodes on 2 cores) are part of the figure; on the robot the
-stamp is the camera's exposure time. Deadline share:
-the policy proposals published within one control period (0.1 s) of their frame. `stages_ms` splits the
+are part of the figure; on the robot the stamp is the camera's exposure time. Deadline share: the policy proposals published within one control period (0.1 s) of their frame. `stages_ms` splits the
 figure: camera (stamp to arrival at the policy), policy (arrival to proposal), safety (proposal to base).
 """
 

@@ -36,7 +36,7 @@ def _summary(values: list[float]) -> dict:
 
 
 def bench_sim(scenario: str = "dynamic12", steps: int = 3000, runs: int = 5, rgb_frames: int = 20) -> dict:
-    """Median env steps/s per depth backend, and RGB frames/s at 640x480."""
+    """Median env steps/s per depth backend, and RGB frames/s at 640x480 per colour backend."""
     _pin_one_core()
     from sim.env import CrowdNavEnv
 
@@ -53,13 +53,14 @@ def bench_sim(scenario: str = "dynamic12", steps: int = 3000, runs: int = 5, rgb
         env.close()
     env = CrowdNavEnv(scenario=scenario)
     env.reset(seed=0)
-    env.world.render_rgb(640, 480)
-    rates = []
-    for _ in range(max(1, runs // 2)):
-        start = time.perf_counter()
-        for _ in range(rgb_frames):
-            env.world.render_rgb(640, 480)
-        rates.append(rgb_frames / (time.perf_counter() - start))
-    result["rgb_frames_per_s (640x480)"] = _summary(rates)
+    for backend in ("mujoco", "prism"):
+        env.world.render_rgb(640, 480, backend=backend)
+        rates = []
+        for _ in range(max(1, runs // 2)):
+            start = time.perf_counter()
+            for _ in range(rgb_frames):
+                env.world.render_rgb(640, 480, backend=backend)
+            rates.append(rgb_frames / (time.perf_counter() - start))
+        result[f"rgb_frames_per_s (640x480, {backend})"] = _summary(rates)
     env.close()
     return result

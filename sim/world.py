@@ -194,7 +194,8 @@ class World:
         self.time_s = 0.0
         self._renderer: dict[tuple[int, int], mujoco.Renderer] = {}
         self._scene: PrismScene | None = None
-        self._rays_cache: dict[tuple, Any] = {}  # CameraRays, and the colour painters
+        self._rays_cache: dict[tuple, CameraRays] = {}
+        self._painters: dict[tuple, Any] = {}  # sim.prism_colour.ColourPainter per camera
 
     # -- episode ---------------------------------------------------------------------------------------
     def reset(self, layout: Layout) -> None:
@@ -416,10 +417,10 @@ class World:
     def _prism_colour(self, camera: D435Config, frame: DepthFrame | None = None) -> np.ndarray:
         from sim.prism_colour import ColourPainter
 
-        key = ("colour", camera.width, camera.height, camera.hfov_deg)
-        painter = self._rays_cache.get(key)
+        key = (camera.width, camera.height, camera.hfov_deg)
+        painter = self._painters.get(key)
         if painter is None:
-            painter = self._rays_cache[key] = ColourPainter(self._camera_rays(camera))
+            painter = self._painters[key] = ColourPainter(self._camera_rays(camera))
         cam, yaw = self.camera_pose()
         scene = self._prism_scene()
         if frame is None:

@@ -222,6 +222,19 @@ def range_message(reading_m: float | None, stamp_ns: int) -> Range:
                  min_range_m=ULTRASONIC_MIN_M, max_range_m=ULTRASONIC_MAX_M, fov_rad=ULTRASONIC_FOV_RAD)
 
 
+def camera_images(world: World, camera: D435Config, rng: np.random.Generator, stamp_ns: int,
+                  colour_backend: str = "prism") -> tuple[Image, Image]:
+    """The fake camera's colour and aligned z16 depth of `world` as it stands, as the drivers publish them."""
+    if colour_backend == "prism":
+        rgb, clean, _label, _visible = world.camera_frames(camera)
+    else:
+        rgb = world.render_rgb(camera.width, camera.height)
+        clean, _label, _visible = world.depth_frame(camera, "prism")
+    depth = depth_to_z16(apply_depth_model(clean, camera, rng))
+    return (Image.from_array(rgb, "rgb8", stamp_ns=stamp_ns, frame_id=CAMERA_FRAME),
+            Image.from_array(depth, "z16", stamp_ns=stamp_ns, frame_id=CAMERA_FRAME))
+
+
 def camera_info(camera: D435Config, stamp_ns: int = 0) -> CameraInfo:
     """Intrinsics of the colour stream (and of the depth aligned to it): a pinhole with square pixels."""
     return CameraInfo(
@@ -351,15 +364,10 @@ class CameraWorker:
         started = time.monotonic()
         pose = snapshot.robot_pose
         world.reset(Layout(pose[:2].copy(), float(pose[2]), snapshot.target_xy, snapshot.obstacle_xy))
-        if self.colour_backend == "prism":
-            rgb, clean, _label, _visible = world.camera_frames(self.camera)
-        else:
-            rgb = world.render_rgb(self.camera.width, self.camera.height)
-            clean, _label, _visible = world.depth_frame(self.camera, "prism")
-        depth = depth_to_z16(apply_depth_model(clean, self.camera, self.rng))
         stamp = snapshot.stamp_ns
-        self.color.put(Image.from_array(rgb, "rgb8", stamp_ns=stamp, frame_id=CAMERA_FRAME))
-        self.depth.put(Image.from_array(depth, "z16", stamp_ns=stamp, frame_id=CAMERA_FRAME))
+        colour, depth = camera_images(world, self.camera, self.rng, stamp, self.colour_backend)
+        self.color.put(colour)
+        self.depth.put(depth)
         if started - self._last_info_s >= self.info_period_s:
             self.info.put(camera_info(self.camera, stamp))
             self._last_info_s = started

@@ -6,11 +6,9 @@ import numpy as np
 
 from policy.evaluation import evaluate
 from policy.pipeline_eval import PipelineController
-from robot.messages import Image
-from sim.d435 import apply_depth_model
 from sim.env import CrowdNavEnv
 from sim.observation import TARGET_U, TARGET_VISIBLE
-from sim.world_node import depth_to_z16
+from sim.world_node import camera_images
 
 
 def test_detector_reading_matches_the_emulation_on_clear_views() -> None:
@@ -22,10 +20,7 @@ def test_detector_reading_matches_the_emulation_on_clear_views() -> None:
     for seed in range(40):
         obs, _info = env.reset(seed=seed)
         controller.reset()
-        rgb, clean, _label, _visible = env.world.camera_frames(controller.camera)
-        depth = depth_to_z16(apply_depth_model(clean, controller.camera, np.random.default_rng(0)))
-        out = controller.core.tick(Image.from_array(rgb, "rgb8", stamp_ns=1, frame_id="camera"),
-                                   Image.from_array(depth, "z16", stamp_ns=1, frame_id="camera"))
+        out = controller.core.tick(*camera_images(env.world, controller.camera, np.random.default_rng(0), 1))
         if obs["target"][TARGET_VISIBLE] > 0.5:
             assert out.reading.visible
             assert abs(out.reading.u - obs["target"][TARGET_U]) < 0.03

@@ -67,6 +67,19 @@ def test_gating_never_shifts_the_episodes_the_env_draws() -> None:
         _obs, info = env.reset(seed=r.seed)
         assert r.outcome in ("success", "collision_obstacle", "collision_wall", "timeout")
         assert info["target_xy"] is not None
+    # A robot that stands still: gated or not, the walkers must walk exactly the same paths (the ranger's
+    # draws would otherwise come out of the env's stream and move them).
+    paths = []
+    for controller in (StraightAhead(0.0), SupervisedController(StraightAhead(0.0))):
+        env = CrowdNavEnv(scenario="dynamic8")
+        obs, _info = env.reset(seed=7)
+        if hasattr(controller, "bind"):
+            controller.bind(env)
+        controller.reset()
+        for _ in range(20):
+            obs, *_ = env.step(controller.act(obs))
+        paths.append(env.world.obstacle_xy.copy())
+    np.testing.assert_array_equal(paths[0], paths[1])
 
 
 def test_proposal_latency_shortens_the_ramp_within_the_period() -> None:
