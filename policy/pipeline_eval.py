@@ -4,7 +4,7 @@ Training and the plain harness read the target from the emulated detection (geom
 which the stack never sees: there, the policy service runs the cone detector on the camera's colour frame and
 builds the SAN's histories from its readings. This controller does exactly what the service does, with the same
 `PolicyCore` (detector, target depth from the full-resolution depth, observation builder, policy), on the
-frames the sim world node would publish (analytic colour and D435-model depth at the sim profile's 640x480).
+frames the sim world node would publish (analytic colour and D435-model depth at the sim profile's size).
 Only transport and real-time pacing are left out, so `sanav eval --pipeline --supervisor` is the in-process
 twin of `sanav sim`.
 """
@@ -16,8 +16,17 @@ import numpy as np
 from sim.d435 import D435Config
 from sim.world_node import camera_images
 
-SIM_CAMERA = D435Config(width=640, height=480)
-"""The sim profile's camera ([nodes.sim_world] width, height)."""
+
+
+def sim_profile_camera() -> D435Config:
+    """The sim profile's camera ([nodes.sim_world] width, height), so the twin renders what the stack does."""
+    from robot.runtime import load_profile
+
+    options = load_profile("sim").node_options("sim_world")
+    return D435Config(width=int(options.get("width", 640)), height=int(options.get("height", 480)))
+
+
+SIM_CAMERA = sim_profile_camera()
 
 
 class PipelineController:

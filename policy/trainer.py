@@ -209,7 +209,9 @@ class Trainer:
                     self._evaluate()
             if self.state.env_steps - last_checkpoint >= cfg.checkpoint_every_steps:
                 self.state.wall_clock_s = base_clock + time.monotonic() - start
-                self.save(with_buffer=False)
+                # The buffer too: a run killed between checkpoints resumes with the transitions it had, not
+                # with the buffer of its previous clean stop (seconds per save, every few minutes).
+                self.save(with_buffer=cfg.save_buffer)
                 last_checkpoint = self.state.env_steps
             bar.update(1)
         bar.close()

@@ -5,7 +5,9 @@ colour frame it came from, and the safety node stamps a command it passes with t
 the base's place then reads, for the first `cmd/safe` carrying each frame's stamp, the age of that picture.
 In the sim profile the frame's stamp is the world state it shows, so the world's render and depth model
 are part of the figure; on the robot the stamp is the camera's exposure time. Deadline share: the policy proposals published within one control period (0.1 s) of their frame. `stages_ms` splits the
-figure: camera (stamp to arrival at the policy), policy (arrival to proposal), safety (proposal to base).
+figure: camera (stamp to arrival at the policy), policy (arrival to proposal), safety (proposal to base); in
+the sim, world (stamp to the frame leaving the world node) and render (colour, depth model, serialising) say
+how much of the camera stage is the simulator's own.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
     policy_ms: list[float] = []
 
     seen: set[int] = set()
-    stages: dict[str, list[float]] = {"camera": [], "policy": []}
+    stages: dict[str, list[float]] = {"world": [], "render": [], "put": [], "camera": [], "policy": []}
     policy_recv: dict[int, int] = {}
 
     def on_safe(msg: VelocityCommand) -> None:
@@ -56,12 +58,21 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                 stages["camera"].append(values["transport_ms"])
                 stages["policy"].append(values["latency_ms"] - values["transport_ms"])
 
+    def on_world(msg) -> None:
+        values = msg.values
+        if "publish_lag_ms" in values and "render_ms" in values:
+            with lock:
+                stages["world"].append(values["publish_lag_ms"])
+                stages["render"].append(values["render_ms"])
+                stages["put"].append(values.get("put_ms", 0.0))
+
     stack = Stack(scenario, policy)
     try:
         stack.start()
         subs = [subscribe(stack.session, topics.CMD_SAFE, ROBOT, on_safe),
                 subscribe(stack.session, topics.CMD_POLICY, ROBOT, on_policy),
-                subscribe(stack.session, topics.DEBUG_POLICY, ROBOT, on_debug)]
+                subscribe(stack.session, topics.DEBUG_POLICY, ROBOT, on_debug),
+                subscribe(stack.session, topics.DEBUG_SIM_WORLD, ROBOT, on_world)]
         records = stack.run_episodes(episodes, seed)
         for sub in subs:
             sub.undeclare()
@@ -81,6 +92,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
             "policy_deadline_met_share": on_time / len(policy_ms) if policy_ms else None,
             # Where the time goes: the frame's stamp to its arrival at the policy (in the sim: the world's
             # render and depth model, then transport), arrival to the published proposal (wait, detector,
-            # observation, actor), proposal to the safe command at the base (the safety hop).
+            # observation, actor), proposal to the safe command at the base (the safety hop); world and render
+            # are the sim camera's share of the camera stage (debug/sim_world).
             "stages_ms": {name: {"p50": pct(v, 50), "p99": pct(v, 99)} for name, v in stages.items()},
         }

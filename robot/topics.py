@@ -117,6 +117,7 @@ EPISODE = Topic("episode", Episode, Qos(Priority.INTERACTIVE_LOW, drop=False), "
 HEARTBEAT = Topic("heartbeat/{node}", Heartbeat, STATUS, "per-node heartbeat from inside its main loop")
 DEBUG_POLICY = Topic("debug/policy", PolicyDebug, STATUS, "policy internals for the dashboard")
 DEBUG_SAFETY = Topic("debug/safety", PolicyDebug, STATUS, "supervisor internals: input rejections, holds, margins")
+DEBUG_SIM_WORLD = Topic("debug/sim_world", PolicyDebug, STATUS, "sim camera: each frame's render time and its lag from the world state it shows")
 BASE_FAULT = Topic("base/fault", BaseFault, SAFETY, "faults reported by the base driver")
 EPISODE_REQUEST = Topic("episode/request", Episode, Qos(Priority.INTERACTIVE_LOW, drop=False), "asks the sim world to start or abort an episode")
 SIM_TRUTH = Topic("sim/truth", SimTruth, STATUS, "simulator ground truth per world step (dashboard, evaluation; never a robot input)")
@@ -136,6 +137,7 @@ TOPICS: tuple[Topic, ...] = (
     HEARTBEAT,
     DEBUG_POLICY,
     DEBUG_SAFETY,
+    DEBUG_SIM_WORLD,
     BASE_FAULT,
     EPISODE_REQUEST,
     SIM_TRUTH,

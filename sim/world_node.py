@@ -53,6 +53,7 @@ from robot.messages import (
     Episode,
     Image,
     Odometry,
+    PolicyDebug,
     Range,
     SimTruth,
     VelocityCommand,
@@ -65,6 +66,7 @@ from robot.topics import (
     CAMERA_DEPTH,
     CAMERA_INFO,
     CMD_SAFE,
+    DEBUG_SIM_WORLD,
     EPISODE,
     EPISODE_REQUEST,
     ODOM,
@@ -286,8 +288,10 @@ class CameraWorker:
         rng: np.random.Generator,
         colour_backend: str = "prism",
         synchronous: bool | None = None,
+        debug: TypedPublisher | None = None,
     ) -> None:
         self.color, self.depth, self.info = color, depth, info
+        self.debug = debug
         self.camera = camera
         self.colour_backend = colour_backend
         self.synchronous = colour_backend == "prism" if synchronous is None else synchronous
@@ -366,13 +370,22 @@ class CameraWorker:
         world.reset(Layout(pose[:2].copy(), float(pose[2]), snapshot.target_xy, snapshot.obstacle_xy))
         stamp = snapshot.stamp_ns
         colour, depth = camera_images(world, self.camera, self.rng, stamp, self.colour_backend)
+        rendered = time.monotonic()
         self.color.put(colour)
         self.depth.put(depth)
+        put_s = time.monotonic() - rendered
         if started - self._last_info_s >= self.info_period_s:
             self.info.put(camera_info(self.camera, stamp))
             self._last_info_s = started
         self.frames += 1
-        self.render_s.append(time.monotonic() - started)
+        render_s = time.monotonic() - started
+        self.render_s.append(render_s)
+        if self.debug is not None:
+            # The frame's age as it leaves the world (loop wake-up, physics, render, serialising): the part of
+            # the stack's frame-to-base latency that the sim adds and a real camera's driver would replace.
+            self.debug.put(PolicyDebug(stamp_ns=stamp, frame_id="sim_world", values={
+                "render_ms": render_s * 1e3, "put_ms": put_s * 1e3,
+                "publish_lag_ms": (time.time_ns() - stamp) / 1e6}))
 
 
 # --- the node ------------------------------------------------------------------------------------------------
@@ -438,7 +451,7 @@ class SimWorldNode(Node):
         self._camera = CameraWorker(
             ctx.publisher(CAMERA_COLOR), ctx.publisher(CAMERA_DEPTH), ctx.publisher(CAMERA_INFO), self.camera,
             self.config.info_period_s, np.random.default_rng([self.config.seed, _SENSOR_STREAM, 1]),
-            self.config.colour_backend,
+            self.config.colour_backend, debug=ctx.publisher(DEBUG_SIM_WORLD),
         )
         self._camera.start()
         if self.config.autostart:

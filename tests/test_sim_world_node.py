@@ -44,6 +44,7 @@ from robot.topics import (
     CAMERA_INFO,
     CMD_POLICY,
     CMD_SAFE,
+    DEBUG_SIM_WORLD,
     EPISODE,
     EPISODE_REQUEST,
     HEARTBEAT,
@@ -134,7 +135,8 @@ class Recorder:
         self.messages: dict[str, list[tuple[float, Message]]] = defaultdict(list)
         self.subscribers = [
             subscribe(session, topic, ROBOT, self._keeper(topic.suffix))
-            for topic in (CAMERA_COLOR, CAMERA_DEPTH, CAMERA_INFO, RANGE_FRONT, ODOM, SIM_TRUTH, EPISODE, HEARTBEAT)
+            for topic in (CAMERA_COLOR, CAMERA_DEPTH, CAMERA_INFO, RANGE_FRONT, ODOM, SIM_TRUTH, EPISODE, HEARTBEAT,
+                          DEBUG_SIM_WORLD)
         ]
 
     def _keeper(self, suffix: str) -> Callable[[Message], None]:
@@ -288,6 +290,15 @@ def test_streams_arrive_at_their_rates_with_valid_shapes(world: World) -> None:
     for colour_frame in colour[-3:]:
         latency_ms = (colour_frame.recv_ns - colour_frame.stamp_ns) / 1e6
         assert 0.0 <= latency_ms < 500.0, latency_ms
+    # Each frame's timing on debug/sim_world carries the frame's stamp: the render is part of its age as it
+    # leaves the world (a step may run up to the pacer's 5 ms tolerance early), and colour, sent once the
+    # pixels are ready, is older on arrival here than the rendering took.
+    timing = {message.stamp_ns: message.values for message in rec.since("debug/sim_world", start)}
+    matched = [(frame, timing[frame.stamp_ns]) for frame in colour if frame.stamp_ns in timing]
+    assert len(matched) >= 0.8 * len(colour), (len(matched), len(colour))
+    for frame, values in matched:
+        assert 0.0 < values["put_ms"] < values["render_ms"] <= values["publish_lag_ms"] + 5.0 + 1e-3, values
+        assert values["render_ms"] - values["put_ms"] <= (frame.recv_ns - frame.stamp_ns) / 1e6 + 5.0, values
 
     front = [r for r in ranges if isinstance(r, Range)]
     assert not any(r.no_echo for r in front)
@@ -362,7 +373,11 @@ def test_forward_command_moves_the_odometry_and_the_deadman_stops_it(world: Worl
 
 def test_episode_requests_success_hold_and_abort(world: World) -> None:
     number = world.start_episode("near", seed=5)
-    odom = world.recorder.last("odom")
+    # The first odometry of the new episode: odom and sim/truth travel at different priorities, so the last
+    # odom to arrive when the episode's first truth does may still be the held world's.
+    started = next(e for e in world.recorder.since("episode", 0.0) if e.event == "start" and e.episode == number)
+    assert wait_until(lambda: any(o.stamp_ns >= started.stamp_ns for o in world.recorder.since("odom", 0.0)), 2.0)
+    odom = next(o for o in world.recorder.since("odom", 0.0) if o.stamp_ns >= started.stamp_ns)
     assert isinstance(odom, Odometry) and odom.x_m == 0.0, "odometry restarts with the episode"
     asked = time.monotonic()
     world.drive(0.3, 0.0, 2.0)
