@@ -17,7 +17,6 @@ from sim.d435 import D435Config
 from sim.world_node import camera_images
 
 
-
 def sim_profile_camera() -> D435Config:
     """The sim profile's camera ([nodes.sim_world] width, height), so the twin renders what the stack does."""
     from robot.runtime import load_profile
