@@ -117,15 +117,32 @@ def run_episode(env, controller: Controller, index: int, seed: int, record: bool
             return EpisodeResult(index, seed, info["outcome"], info["episode_stats"], trajectory, obstacles, target_xy)
 
 
-def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool, bool, float]) -> list[EpisodeResult]:
+@dataclass(frozen=True)
+class EvalJob:
+    """One worker's share of an evaluation: which episodes, and how the harness is set up for them."""
+
+    scenario: str
+    controller_spec: str
+    env_kwargs: dict[str, Any]
+    indices: list[int]
+    seed: int
+    record_first: int = 0
+    supervised: bool = False
+    pipeline: bool = False
+    proposal_latency_s: float = 0.0
+    pipeline_camera: tuple[int, int] | None = None
+    """(width, height) of the rendered frames with `pipeline`; None: the sim profile's."""
+
+
+def _worker(job: EvalJob) -> list[EpisodeResult]:
     import torch
 
     torch.set_num_threads(1)
     import sim  # noqa: F401  (registers the env)
     from sim.env import CrowdNavEnv
 
-    scenario, controller_spec, env_kwargs, indices, seed, record_first, supervised, pipeline, proposal_latency_s = args
-    if supervised:
+    env_kwargs, indices, seed = job.env_kwargs, job.indices, job.seed
+    if job.supervised:
         from dataclasses import replace
 
         from safety.rules import DEFAULT_LIMITS
@@ -133,18 +150,21 @@ def _worker(args: tuple[str, str, dict[str, Any], list[int], int, int, bool, boo
         # As `sanav sim`'s world: success is the supervisor's to judge, from its sensors (collisions and the
         # timeout stay physical).
         env_kwargs = {**env_kwargs, "limits": replace(DEFAULT_LIMITS, success_gap_m=-1.0)}
-    env = CrowdNavEnv(scenario=scenario, **env_kwargs)
-    if pipeline:
-        from policy.pipeline_eval import PipelineController
+    env = CrowdNavEnv(scenario=job.scenario, **env_kwargs)
+    if job.pipeline:
+        from policy.pipeline_eval import SIM_CAMERA, PipelineController
+        from sim.d435 import D435Config
 
-        controller = PipelineController(controller_spec, seed=seed + indices[0])
+        camera = SIM_CAMERA if job.pipeline_camera is None else D435Config(*job.pipeline_camera)
+        controller = PipelineController(job.controller_spec, camera=camera, seed=seed + indices[0])
     else:
-        controller = make_controller(controller_spec)
-    if supervised:
+        controller = make_controller(job.controller_spec)
+    if job.supervised:
         from safety.sim_gate import SupervisedController
 
-        controller = SupervisedController(controller, seed=seed + indices[0], proposal_latency_s=proposal_latency_s)
-    out = [run_episode(env, controller, i, seed + i, record=i < record_first) for i in indices]
+        controller = SupervisedController(controller, seed=seed + indices[0],
+                                          proposal_latency_s=job.proposal_latency_s)
+    out = [run_episode(env, controller, i, seed + i, record=i < job.record_first) for i in indices]
     env.close()
     return out
 
@@ -161,6 +181,7 @@ def evaluate(
     supervised: bool = False,
     pipeline: bool = False,
     proposal_latency_s: float = 0.0,
+    pipeline_camera: tuple[int, int] | None = None,
 ) -> list[EpisodeResult]:
     """Run `episodes` episodes split over worker processes; results come back ordered by index.
 
@@ -173,8 +194,8 @@ def evaluate(
     env_kwargs = env_kwargs or {}
     chunk = max(1, min(10, episodes // (workers * 4) or 1))
     jobs = [
-        (scenario, controller_spec, env_kwargs, list(range(i, min(i + chunk, episodes))), seed, record_first, supervised, pipeline,
-         proposal_latency_s)
+        EvalJob(scenario, controller_spec, env_kwargs, list(range(i, min(i + chunk, episodes))), seed, record_first,
+                supervised, pipeline, proposal_latency_s, pipeline_camera)
         for i in range(0, episodes, chunk)
     ]
     results: list[EpisodeResult] = []

@@ -30,7 +30,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
     policy_ms: list[float] = []
 
     seen: set[int] = set()
-    stages: dict[str, list[float]] = {"world": [], "render": [], "put": [], "camera": [], "policy": []}
+    stages: dict[str, list[float]] = {"world": [], "start": [], "render": [], "put": [], "camera": [], "policy": []}
     policy_recv: dict[int, int] = {}
 
     def on_safe(msg: VelocityCommand) -> None:
@@ -65,6 +65,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                 stages["world"].append(values["publish_lag_ms"])
                 stages["render"].append(values["render_ms"])
                 stages["put"].append(values.get("put_ms", 0.0))
+                stages["start"].append(values.get("start_lag_ms", 0.0))
 
     stack = Stack(scenario, policy)
     try:

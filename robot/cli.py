@@ -172,6 +172,7 @@ def eval_cmd(
     supervisor: Annotated[bool, typer.Option(help="Gate commands through the safety supervisor, as `sanav sim` does.")] = False,
     pipeline: Annotated[bool, typer.Option(help="Cone detector on rendered frames, as the policy service (slower).")] = False,
     proposal_latency: Annotated[float, typer.Option(help="With --supervisor: seconds from frame to the proposal at the gate.")] = 0.0,
+    camera: Annotated[str | None, typer.Option(help="With --pipeline: frame size WxH (default: the sim profile's).")] = None,
 ) -> None:
     """Fast in-process benchmark of a controller on a scenario."""
     from tqdm import tqdm
@@ -191,6 +192,17 @@ def eval_cmd(
             load_agent(policy)
         except CheckpointError as exc:
             _fail(str(exc))
+    pipeline_camera = None
+    if camera is not None:
+        if not pipeline:
+            _fail("--camera sizes the rendered frames of --pipeline; add --pipeline")
+        try:
+            width, height = (int(n) for n in camera.lower().split("x"))
+            pipeline_camera = (width, height)
+            if not (16 <= width <= 1280 and 16 <= height <= 960):
+                raise ValueError
+        except ValueError:
+            _fail(f"--camera {camera!r}: expected WxH within 16..1280 x 16..960, e.g. 424x240")
     env_kwargs = {}
     if not noise:
         env_kwargs["camera"] = D435Config().noiseless()
@@ -200,13 +212,17 @@ def eval_cmd(
         results = evaluate(
             scenario, policy, episodes, seed=seed, workers=workers, env_kwargs=env_kwargs,
             record_first=plot_episodes if plot else 0, progress=bar.update, supervised=supervisor,
-            pipeline=pipeline, proposal_latency_s=proposal_latency,
+            pipeline=pipeline, proposal_latency_s=proposal_latency, pipeline_camera=pipeline_camera,
         )
     summary = summarise(results, scenario, policy, seed)
     summary["noise"] = noise
     summary["actuation_latency_s"] = latency
     summary["supervisor"] = supervisor
     summary["pipeline"] = pipeline
+    if pipeline:
+        from policy.pipeline_eval import SIM_CAMERA
+
+        summary["pipeline_camera"] = list(pipeline_camera or (SIM_CAMERA.width, SIM_CAMERA.height))
     summary["proposal_latency_s"] = proposal_latency if supervisor else None
     console.print(_summary_table(summary))
     if json_path:

@@ -1,8 +1,13 @@
-"""`sanav bench sim`: environment steps per second on one core, and the RGB frame rate.
+"""`sanav bench sim`: environment steps per second on one core, the RGB frame rate, and the sim camera's frame cost.
 
 Each run steps the real env (physics, obstacle motion, depth, D435 noise, detection emulation, reward) with
 a fixed pseudo-random action sequence, resetting at episode ends, pinned to one core. Medians over runs,
 because this machine is shared and noisy.
+
+The sim camera's frame (colour, depth model, z16, as the world node publishes it) is timed back-to-back and
+paced at the camera's 10 Hz with the process asleep in between, because the second is what the stack pays:
+on this machine a frame after a 100 ms sleep costs 2-3 times a back-to-back one (caches gone cold), which is
+why the sim profile renders 424x240.
 """
 
 from __future__ import annotations
@@ -62,5 +67,28 @@ def bench_sim(scenario: str = "dynamic12", steps: int = 3000, runs: int = 5, rgb
                 env.world.render_rgb(640, 480, backend=backend)
             rates.append(rgb_frames / (time.perf_counter() - start))
         result[f"rgb_frames_per_s (640x480, {backend})"] = _summary(rates)
+    for width, height in ((640, 480), (424, 240)):
+        result[f"sim_camera_frame_ms ({width}x{height})"] = _camera_frame_ms(env.world, width, height, rgb_frames)
     env.close()
     return result
+
+
+def _camera_frame_ms(world, width: int, height: int, frames: int, period_s: float = 0.1) -> dict:
+    """Median ms of one `camera_images` frame, back-to-back and paced (asleep for the rest of each period)."""
+    from sim.d435 import D435Config
+    from sim.world_node import camera_images
+
+    camera, rng = D435Config(width=width, height=height), np.random.default_rng(0)
+    camera_images(world, camera, rng, 0)
+
+    def timed(paced: bool) -> float:
+        costs = []
+        for _ in range(frames):
+            if paced:
+                time.sleep(period_s)
+            start = time.perf_counter()
+            camera_images(world, camera, rng, 0)
+            costs.append((time.perf_counter() - start) * 1e3)
+        return statistics.median(costs)
+
+    return {"back_to_back": timed(False), "paced_10hz": timed(True)}

@@ -431,12 +431,21 @@ class World:
     def camera_frames(self, camera: D435Config) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Colour, clean z-depth, labels and the target's visible fraction from one analytic render (the sim
         camera's fast path: colour and depth share the geometry)."""
-        cam, yaw = self.camera_pose()
-        frame = render_depth(self._prism_scene(), cam, yaw, self._camera_rays(camera), camera.max_z_m * 2.0,
-                             with_index=True)
-        rgb = self._prism_colour(camera, frame)
+        frame = self.camera_geometry(camera)
+        rgb = self.paint_colour(camera, frame)
         unoccluded = frame.target_pixels_unoccluded
         return rgb, frame.depth, frame.label, (frame.target_pixels_visible / unoccluded if unoccluded else 0.0)
+
+    def camera_geometry(self, camera: D435Config) -> DepthFrame:
+        """The analytic render colour and depth share: z-depth, labels and which cylinder each pixel meets."""
+        cam, yaw = self.camera_pose()
+        return render_depth(self._prism_scene(), cam, yaw, self._camera_rays(camera), camera.max_z_m * 2.0,
+                            with_index=True)
+
+    def paint_colour(self, camera: D435Config, frame: DepthFrame) -> np.ndarray:
+        """Colour of `camera_geometry`'s frame. Reads the world, never writes it, so it may run on another
+        thread while the caller applies the depth model (the scene was built by `camera_geometry`)."""
+        return self._prism_colour(camera, frame)
 
     def _camera_rays(self, camera: D435Config) -> CameraRays:
         key = (camera.width, camera.height, camera.hfov_deg)

@@ -39,6 +39,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Mapping
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -119,6 +120,9 @@ class SimWorldOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """"prism": colour painted from the analytic renderer (sim/prism_colour.py, ~5 ms for colour and depth at
     640x480); "mujoco": MuJoCo's renderer (20-80 ms a frame here, all of it between the frame's stamp and
     the policy)."""
+    colour_thread: bool = True
+    """Paint the analytic colour on a second thread while the loop's applies the depth model: a frame then
+    costs the longer of the two, and the frame's age at the policy drops by the shorter."""
     info_period_s: float = 1.0
     rate_hz: float | None = None
     """The loop rate (default: `rates.ultrasonic_hz`, the fastest stream the world fakes)."""
@@ -225,14 +229,20 @@ def range_message(reading_m: float | None, stamp_ns: int) -> Range:
 
 
 def camera_images(world: World, camera: D435Config, rng: np.random.Generator, stamp_ns: int,
-                  colour_backend: str = "prism") -> tuple[Image, Image]:
-    """The fake camera's colour and aligned z16 depth of `world` as it stands, as the drivers publish them."""
+                  colour_backend: str = "prism", executor: Executor | None = None) -> tuple[Image, Image]:
+    """The fake camera's colour and aligned z16 depth of `world` as it stands, as the drivers publish them.
+
+    With an `executor` (analytic colour only) the colour is painted on its thread while this one applies the
+    depth model: both are numpy passes that release the GIL, so a frame takes the longer of the two."""
     if colour_backend == "prism":
-        rgb, clean, _label, _visible = world.camera_frames(camera)
+        frame = world.camera_geometry(camera)
+        painting = executor.submit(world.paint_colour, camera, frame) if executor is not None else None
+        depth = depth_to_z16(apply_depth_model(frame.depth, camera, rng))
+        rgb = painting.result() if painting is not None else world.paint_colour(camera, frame)
     else:
         rgb = world.render_rgb(camera.width, camera.height)
         clean, _label, _visible = world.depth_frame(camera, "prism")
-    depth = depth_to_z16(apply_depth_model(clean, camera, rng))
+        depth = depth_to_z16(apply_depth_model(clean, camera, rng))
     return (Image.from_array(rgb, "rgb8", stamp_ns=stamp_ns, frame_id=CAMERA_FRAME),
             Image.from_array(depth, "z16", stamp_ns=stamp_ns, frame_id=CAMERA_FRAME))
 
@@ -289,9 +299,12 @@ class CameraWorker:
         colour_backend: str = "prism",
         synchronous: bool | None = None,
         debug: TypedPublisher | None = None,
+        colour_thread: bool = False,
     ) -> None:
         self.color, self.depth, self.info = color, depth, info
         self.debug = debug
+        self._colour_pool = (ThreadPoolExecutor(1, thread_name_prefix="sim-colour")
+                             if colour_thread and colour_backend == "prism" else None)
         self.camera = camera
         self.colour_backend = colour_backend
         self.synchronous = colour_backend == "prism" if synchronous is None else synchronous
@@ -330,6 +343,8 @@ class CameraWorker:
             self._thread.join(timeout_s)
         if self.synchronous:
             self._close_world()
+        if self._colour_pool is not None:
+            self._colour_pool.shutdown(wait=True)
 
     def _next(self) -> WorldSnapshot | None:
         with self._wake:
@@ -366,10 +381,11 @@ class CameraWorker:
 
     def _render(self, world: World, snapshot: WorldSnapshot) -> None:
         started = time.monotonic()
+        started_ns = time.time_ns()
         pose = snapshot.robot_pose
         world.reset(Layout(pose[:2].copy(), float(pose[2]), snapshot.target_xy, snapshot.obstacle_xy))
         stamp = snapshot.stamp_ns
-        colour, depth = camera_images(world, self.camera, self.rng, stamp, self.colour_backend)
+        colour, depth = camera_images(world, self.camera, self.rng, stamp, self.colour_backend, self._colour_pool)
         rendered = time.monotonic()
         self.color.put(colour)
         self.depth.put(depth)
@@ -384,7 +400,7 @@ class CameraWorker:
             # The frame's age as it leaves the world (loop wake-up, physics, render, serialising): the part of
             # the stack's frame-to-base latency that the sim adds and a real camera's driver would replace.
             self.debug.put(PolicyDebug(stamp_ns=stamp, frame_id="sim_world", values={
-                "render_ms": render_s * 1e3, "put_ms": put_s * 1e3,
+                "render_ms": render_s * 1e3, "put_ms": put_s * 1e3, "start_lag_ms": (started_ns - stamp) / 1e6,
                 "publish_lag_ms": (time.time_ns() - stamp) / 1e6}))
 
 
@@ -451,7 +467,7 @@ class SimWorldNode(Node):
         self._camera = CameraWorker(
             ctx.publisher(CAMERA_COLOR), ctx.publisher(CAMERA_DEPTH), ctx.publisher(CAMERA_INFO), self.camera,
             self.config.info_period_s, np.random.default_rng([self.config.seed, _SENSOR_STREAM, 1]),
-            self.config.colour_backend, debug=ctx.publisher(DEBUG_SIM_WORLD),
+            self.config.colour_backend, debug=ctx.publisher(DEBUG_SIM_WORLD), colour_thread=self.config.colour_thread,
         )
         self._camera.start()
         if self.config.autostart:

@@ -33,3 +33,22 @@ def test_pipeline_episodes_run_with_fixed_seeds() -> None:
     assert [r.seed for r in results] == [3, 4]
     assert all(r.outcome in ("success", "collision_obstacle", "collision_wall", "timeout") for r in results)
     assert all(r.stats["time_s"] > 0 for r in results)
+
+
+def test_pipeline_renders_at_the_size_asked_and_refuses_nonsense(tmp_path) -> None:
+    """`--camera WxH` sizes the rendered frames (the JSON says which); a bad size is a clear error."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from robot.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "eval.json"
+    result = runner.invoke(app, ["eval", "--scenario", "static4", "--episodes", "1", "--workers", "1",
+                                 "--policy", "scripted", "--pipeline", "--camera", "212x120", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    assert json.loads(out.read_text())["pipeline_camera"] == [212, 120]
+    for bad in (["--pipeline", "--camera", "wide"], ["--pipeline", "--camera", "8x8"], ["--camera", "424x240"]):
+        result = runner.invoke(app, ["eval", "--scenario", "static4", "--episodes", "1", "--policy", "scripted", *bad])
+        assert result.exit_code != 0 and "--camera" in result.output, result.output

@@ -25,22 +25,47 @@ def frames(scenario: str, seeds: range):
         yield env.world
 
 
-@pytest.mark.parametrize("scenario", ["static4", "dynamic8", "room_crossing"])
-def test_detector_sees_the_same_cone_in_both_renderers(scenario: str) -> None:
+@pytest.mark.parametrize(("scenario", "size"), [("static4", (640, 480)), ("dynamic8", (640, 480)),
+                                              ("room_crossing", (640, 480)), ("static4", (424, 240)),
+                                              ("dynamic8", (424, 240))])
+def test_detector_sees_the_same_cone_in_both_renderers(scenario: str, size: tuple[int, int]) -> None:
+    """At the size the detector was tuned at, and at the sim profile's 424x240."""
+    width, height = size
+    camera = D435Config(width=width, height=height)
+    clearly_in_view_px = 200 * width * height / (640 * 480)
     detector = ConeDetector()
     compared = 0
     for world in frames(scenario, range(12)):
-        reference = detector.detect(world.render_rgb(640, 480))
-        painted = detector.detect(world.render_rgb(640, 480, backend="prism"))
-        _depth, label, visible = world.depth_frame(CAMERA, "prism")
-        if visible > 0.5 and np.count_nonzero(label == 4) > 200:  # clearly in view: both must find it
+        reference = detector.detect(world.render_rgb(width, height))
+        painted = detector.detect(world.render_rgb(width, height, backend="prism"))
+        _depth, label, visible = world.depth_frame(camera, "prism")
+        if visible > 0.5 and np.count_nonzero(label == 4) > clearly_in_view_px:  # both must find it
             assert reference and painted
         if reference and painted:
             np.testing.assert_allclose(painted[0].box_xyxy, reference[0].box_xyxy, atol=3.0)
             compared += 1
         else:
-            assert not reference and not painted or visible < 0.5 or np.count_nonzero(label == 4) < 200
+            assert not reference and not painted or visible < 0.5 or np.count_nonzero(label == 4) < clearly_in_view_px
     assert compared >= 3
+
+
+def test_the_sim_profile_renders_a_d435_mode_the_policy_takes() -> None:
+    """424x240 is the D435's 16:9 mode at half the real profile's 848x480: the same aspect and HFOV as the robot."""
+    from policy.pipeline_eval import sim_profile_camera
+    from robot.runtime import load_profile
+
+    camera = sim_profile_camera()
+    real = load_profile("real").node_options("realsense")
+    assert (camera.width, camera.height) == (424, 240)
+    assert 2 * camera.width == real["width"] and 2 * camera.height == real["height"]
+
+
+def test_sim_bench_times_the_camera_frame_paced_and_back_to_back() -> None:
+    from sim.bench import _camera_frame_ms
+
+    world = next(frames("static4", range(1)))
+    timing = _camera_frame_ms(world, 424, 240, frames=2, period_s=0.01)
+    assert set(timing) == {"back_to_back", "paced_10hz"} and all(v > 0.0 for v in timing.values())
 
 
 def test_one_render_gives_colour_and_the_exact_depth() -> None:
