@@ -120,25 +120,35 @@ class TD3Agent:
         noise = noise.clamp(-self.config.noise_clip, self.config.noise_clip)
         return (self.actor_target(next_features) + noise).clamp(-1.0, 1.0)
 
-    def update(self, batch: Mapping[str, object]) -> dict[str, float]:
-        """One TD3 step on a replay-buffer sample; returns the losses (actor_loss only on delayed steps)."""
+    def update(self, batch: Mapping[str, object], train_encoder: bool = True, train_actor: bool = True) -> dict[str, float]:
+        """One TD3 step on a replay-buffer sample; returns the losses (actor_loss only on delayed steps).
+
+        Fine-tuning a policy that learned elsewhere (a distilled student) starts with fresh critics, whose
+        early gradients would rewrite the encoder the actor reads: `train_encoder=False` keeps it (and its
+        target) as it is, `train_actor=False` fits the critics alone (a critic warm-up)."""
         data = batch_to_tensors(batch, self.device)
-        features, stats = self.critic_update(data)
+        features, stats = self.critic_update(data, train_encoder)
         self.updates += 1
         if self.updates % self.config.policy_delay == 0:
-            stats.update(self.actor_update(features.detach()))
-            self.update_targets()
+            if train_actor:
+                stats.update(self.actor_update(features.detach()))
+                self.update_targets()
+            else:
+                soft_update(self.critic_target, self.critic, self.config.tau)
         return stats
 
-    def critic_update(self, data: Mapping[str, object]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Steps 1-2: TD target from the target nets, then one optimiser step on encoder + twin critics."""
+    def critic_update(self, data: Mapping[str, object], train_encoder: bool = True) -> tuple[torch.Tensor, dict[str, float]]:
+        """Steps 1-2: TD target from the target nets, then one optimiser step on encoder + twin critics
+        (the critics alone with `train_encoder=False`: the encoder's parameters get no gradient, so Adam
+        leaves them be)."""
         with torch.no_grad():
             next_features = self.encoder_target(data["next_obs"])
             next_action = self.smoothed_target_action(next_features)
             next_q = self.critic_target(next_features, next_action).min(dim=0).values
             target_q = data["reward"] + data["discount"] * next_q
 
-        features = self.encoder(data["obs"])
+        with torch.set_grad_enabled(train_encoder):
+            features = self.encoder(data["obs"])
         q = self.critic(features, self.scaler.to_normalised(data["action"]))  # (2, B)
         critic_loss = F.mse_loss(q[0], target_q) + F.mse_loss(q[1], target_q)
         self.critic_optimizer.zero_grad(set_to_none=True)

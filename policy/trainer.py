@@ -68,7 +68,13 @@ class TrainConfig:
     num_threads: int = 2
     cnn: str = "default"
     init_from: str | None = None
-    """A san-td3/td3 policy file (e.g. a distilled student) whose encoder and actor start the training."""
+    """A san-td3/td3 policy file (e.g. a distilled student) whose encoder and actor start the training; it
+    also acts from the first step (no random-action warm-up)."""
+    critic_warmup_updates: int = 0
+    """TD3 only: the first updates fit the fresh critics alone (encoder and actor held), so the actor of
+    `init_from` is not pushed by a critic that knows nothing yet."""
+    freeze_encoder: bool = False
+    """TD3 only: the critic loss never trains the encoder (fine-tuning on a distilled student's features)."""
     episode_timeout_s: float | None = None
     """Shorter episodes for quick experiments; None keeps the paper's 30 s (evaluation always uses 30 s)."""
 
@@ -85,6 +91,10 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
     config = TrainConfig(**raw)
     if config.algo not in ALGOS:
         raise ValueError(f"algo {config.algo!r}: expected one of {', '.join(ALGOS)}")
+    if config.algo == "dqn-san" and (config.critic_warmup_updates or config.freeze_encoder):
+        raise ValueError("critic_warmup_updates and freeze_encoder are TD3 options; dqn-san has no actor")
+    if config.critic_warmup_updates < 0:
+        raise ValueError(f"critic_warmup_updates {config.critic_warmup_updates}: expected >= 0")
     return config
 
 
@@ -146,10 +156,18 @@ class Trainer:
             getattr(self.agent, name).load_state_dict(getattr(source, name).state_dict())
             getattr(self.agent, f"{name}_target").load_state_dict(getattr(source, name).state_dict())
 
+    def _update(self, batch: dict[str, Any]) -> None:
+        cfg = self.config
+        if cfg.algo == "dqn-san":
+            self.agent.update(batch)
+            return
+        warming = self.state.updates < cfg.critic_warmup_updates
+        self.agent.update(batch, train_encoder=not (warming or cfg.freeze_encoder), train_actor=not warming)
+
     # -- acting -------------------------------------------------------------------------------------------
     def _act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         cfg = self.config
-        if self.state.env_steps < cfg.learning_starts:
+        if self.state.env_steps < cfg.learning_starts and not cfg.init_from:
             return self._random_action()
         if cfg.algo == "dqn-san":
             frac = min(1.0, self.state.env_steps / cfg.epsilon_decay_steps)
@@ -194,7 +212,7 @@ class Trainer:
             if self.state.env_steps >= cfg.learning_starts:
                 update_debt += cfg.updates_per_step
                 while update_debt >= 1.0:
-                    self.agent.update(self.buffer.sample(cfg.batch_size, augment=cfg.shift_px > 0))
+                    self._update(self.buffer.sample(cfg.batch_size, augment=cfg.shift_px > 0))
                     self.state.updates += 1
                     update_debt -= 1.0
             if terminated or truncated:

@@ -92,6 +92,23 @@ def test_delayed_actor_and_targets(buffer) -> None:
         torch.testing.assert_close(p, (1 - tau) * encoder_target_before[name] + tau * online)
 
 
+def test_fine_tuning_switches_hold_the_encoder_and_the_actor(buffer) -> None:
+    """train_encoder=False: only the critic heads learn (encoder and its target untouched); with
+    train_actor=False as well (critic warm-up) the delayed step moves the critics' targets, nothing else."""
+    agent = TD3Agent(TD3Config(policy_delay=1))
+    encoder, encoder_target, actor = snapshot(agent.encoder), snapshot(agent.encoder_target), snapshot(agent.actor)
+    critic, critic_target = snapshot(agent.critic), snapshot(agent.critic_target)
+    stats = agent.update(buffer.sample(32), train_encoder=False, train_actor=False)
+    assert "actor_loss" not in stats
+    assert changed(critic, agent.critic) == set(critic) and changed(critic_target, agent.critic_target)
+    assert not changed(encoder, agent.encoder) and not changed(encoder_target, agent.encoder_target)
+    assert not changed(actor, agent.actor)
+    assert all(p.grad is None for p in agent.encoder.parameters())
+    stats = agent.update(buffer.sample(32), train_encoder=False)
+    assert "actor_loss" in stats and changed(actor, agent.actor) == set(actor)
+    assert not changed(encoder, agent.encoder) and not changed(encoder_target, agent.encoder_target)
+
+
 def test_soft_update_math() -> None:
     target, online = TwinCritic(4, 8), TwinCritic(4, 8)
     before = snapshot(target)

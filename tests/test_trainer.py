@@ -103,6 +103,30 @@ def test_init_from_a_policy_copies_encoder_and_actor(tmp_path):
     assert load_agent(path)[0] == "san-td3"
 
 
+def test_fine_tune_acts_with_the_policy_and_warms_the_critic_up(tmp_path):
+    """With init_from there is no random-action phase, and during the critic warm-up the encoder and actor
+    stay the student's; after it (freeze_encoder) the actor learns and the encoder still does not."""
+    from policy.checkpoint import save_policy
+    from policy.trainer import make_agent
+    from sim.observation import ObservationSpec
+
+    source = make_agent(TrainConfig(seed=42), ObservationSpec())
+    path = tmp_path / "student.pt"
+    save_policy(path, "san-td3", source)
+    config = _config(total_steps=80, init_from=str(path), learning_starts=40, critic_warmup_updates=10,
+                     freeze_encoder=True, updates_per_step=1.0, exploration_noise=0.0)
+    trainer = Trainer(config, tmp_path / "run")
+    obs, _ = trainer.env.reset(seed=0)
+    np.testing.assert_allclose(trainer._act(obs), source.act(obs), atol=1e-6)  # the student, not uniform noise
+    trainer.run(progress=False)
+    assert trainer.state.updates >= 20
+    encoder, actor = trainer.agent.encoder.state_dict(), trainer.agent.actor.state_dict()
+    assert all(torch.equal(encoder[k], v) for k, v in source.encoder.state_dict().items())
+    assert any(not torch.equal(actor[k], v) for k, v in source.actor.state_dict().items())
+    with pytest.raises(ValueError, match="TD3 options"):
+        load_train_config(None, algo="dqn-san", freeze_encoder=True)
+
+
 def test_plot_runs_draws_rl_and_distillation_logs(tmp_path):
     """The ablation figure reads both log kinds: a trainer's eval/train CSVs and a distiller's rounds."""
     from policy.trainer import plot_runs
