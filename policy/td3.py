@@ -108,6 +108,15 @@ class TD3Agent:
         self.scaler = ActionScaler(device=self.device)
         self.noise = torch.Generator(device=self.device).manual_seed(config.seed + 1)
         self.updates = 0
+        self.anchor: Actor | None = None
+        self.anchor_weight = 0.0
+
+    def set_anchor(self, actor: Actor, weight: float) -> None:
+        """Fine-tuning: the actor loss becomes -Q / mean|Q| + weight * MSE(actor, anchor) on the same features
+        (TD3+BC's normalisation), so a critic that is still wrong somewhere cannot drag the actor far from the
+        policy it started as (`anchor`, kept frozen)."""
+        self.anchor = frozen_copy(actor)
+        self.anchor_weight = float(weight)
 
     # ---------------------------------------------------------------- learning
 
@@ -163,7 +172,15 @@ class TD3Agent:
 
     def actor_update(self, features: torch.Tensor) -> dict[str, float]:
         """Step 3a: maximise Q1(f, actor(f)) over the actor head only; `features` come in detached."""
-        actor_loss = -self.critic.q1(features, self.actor(features)).mean()
+        action = self.actor(features)
+        q = self.critic.q1(features, action)
+        if self.anchor is None:
+            actor_loss = -q.mean()
+        else:
+            with torch.no_grad():
+                reference = self.anchor(features)
+            scale = q.abs().mean().detach().clamp_min(1e-6)
+            actor_loss = -q.mean() / scale + self.anchor_weight * F.mse_loss(action, reference)
         actor_params = list(self.actor.parameters())
         # Gradients for the actor only: the critic's parameters are not the actor loss's to change.
         grads = torch.autograd.grad(actor_loss, actor_params)

@@ -75,6 +75,9 @@ class TrainConfig:
     `init_from` is not pushed by a critic that knows nothing yet."""
     freeze_encoder: bool = False
     """TD3 only: the critic loss never trains the encoder (fine-tuning on a distilled student's features)."""
+    anchor_weight: float = 0.0
+    """TD3 with init_from: weight of the pull back to the starting actor in the actor loss (`TD3Agent.set_anchor`;
+    0 = plain TD3)."""
     episode_timeout_s: float | None = None
     """Shorter episodes for quick experiments; None keeps the paper's 30 s (evaluation always uses 30 s)."""
 
@@ -93,6 +96,10 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
         raise ValueError(f"algo {config.algo!r}: expected one of {', '.join(ALGOS)}")
     if config.algo == "dqn-san" and (config.critic_warmup_updates or config.freeze_encoder):
         raise ValueError("critic_warmup_updates and freeze_encoder are TD3 options; dqn-san has no actor")
+    if config.anchor_weight and (config.algo == "dqn-san" or not config.init_from):
+        raise ValueError("anchor_weight pulls a TD3 actor back to its init_from policy: it needs both")
+    if config.anchor_weight < 0:
+        raise ValueError(f"anchor_weight {config.anchor_weight}: expected >= 0")
     if config.critic_warmup_updates < 0:
         raise ValueError(f"critic_warmup_updates {config.critic_warmup_updates}: expected >= 0")
     return config
@@ -133,6 +140,12 @@ class Trainer:
         self.agent = make_agent(config, self.env.spec_obs)
         if config.init_from and not resume:
             self._init_from(config.init_from)
+        if config.anchor_weight:
+            from policy.checkpoint import load_agent
+
+            # The starting policy's actor, on a resume too (it is not in the checkpoint; its file is).
+            self.agent.set_anchor(load_agent(config.init_from, expect_network=self.agent.encoder.config)[1].actor,
+                                  config.anchor_weight)
         self.buffer = ReplayBuffer(
             config.buffer_capacity, self.env.spec_obs, n_envs=1, n_step=config.n_step, gamma=config.gamma,
             shift_px=config.shift_px, seed=config.seed,

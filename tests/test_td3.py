@@ -109,6 +109,23 @@ def test_fine_tuning_switches_hold_the_encoder_and_the_actor(buffer) -> None:
     assert not changed(encoder, agent.encoder) and not changed(encoder_target, agent.encoder_target)
 
 
+def test_anchored_actor_loss_is_normalised_q_plus_the_pull_to_the_anchor(buffer) -> None:
+    """Hand-computed: -Q1 / mean|Q1| + w * MSE(actor, anchor); the anchor itself never moves."""
+    agent = TD3Agent()
+    start = TD3Agent(TD3Config(seed=7))
+    agent.set_anchor(start.actor, 0.5)
+    features = agent.encoder(batch_to_tensors(buffer.sample(16))["obs"]).detach()
+    with torch.no_grad():
+        action = agent.actor(features)
+        q = agent.critic.q1(features, action)
+        expected = -q.mean() / q.abs().mean() + 0.5 * ((action - start.actor(features)) ** 2).mean()
+    anchor_before = snapshot(agent.anchor)
+    stats = agent.actor_update(features)
+    assert stats["actor_loss"] == pytest.approx(float(expected), rel=1e-5)
+    assert not changed(anchor_before, agent.anchor)
+    assert all(not p.requires_grad for p in agent.anchor.parameters())
+
+
 def test_soft_update_math() -> None:
     target, online = TwinCritic(4, 8), TwinCritic(4, 8)
     before = snapshot(target)

@@ -125,6 +125,12 @@ def test_fine_tune_acts_with_the_policy_and_warms_the_critic_up(tmp_path):
     assert any(not torch.equal(actor[k], v) for k, v in source.actor.state_dict().items())
     with pytest.raises(ValueError, match="TD3 options"):
         load_train_config(None, algo="dqn-san", freeze_encoder=True)
+    with pytest.raises(ValueError, match="init_from"):
+        load_train_config(None, anchor_weight=1.0)
+    anchored = Trainer(_config(total_steps=10, init_from=str(path), anchor_weight=1.0), tmp_path / "anchored")
+    assert anchored.agent.anchor is not None and anchored.agent.anchor_weight == 1.0
+    reference = source.actor.state_dict()
+    assert all(torch.equal(v, reference[k]) for k, v in anchored.agent.anchor.state_dict().items())
 
 
 def test_plot_runs_draws_rl_and_distillation_logs(tmp_path):
