@@ -23,7 +23,8 @@ from robot.session import subscribe
 from robot.stack import ROBOT, Stack
 
 
-def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int = 0, policy: str | None = None) -> dict:
+def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int = 0, policy: str | None = None,
+                        camera: str | None = None) -> dict:
     """p50/p99 of frame -> cmd/policy and frame -> cmd/safe (ms), and the share of on-time proposals."""
     lock = threading.Lock()
     safe_ms: list[float] = []
@@ -67,7 +68,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                 stages["put"].append(values.get("put_ms", 0.0))
                 stages["start"].append(values.get("start_lag_ms", 0.0))
 
-    stack = Stack(scenario, policy)
+    stack = Stack(scenario, policy, camera=camera)
     try:
         stack.start()
         subs = [subscribe(stack.session, topics.CMD_SAFE, ROBOT, on_safe),
@@ -87,6 +88,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
         on_time = sum(v <= CONTROL_PERIOD_S * 1e3 for v in policy_ms)
         return {
             "scenario": scenario,
+            "camera": camera or "profile",
             "episodes": len(records),
             "frame_to_safe_ms": {"p50": pct(safe_ms, 50), "p99": pct(safe_ms, 99), "n": len(safe_ms)},
             "frame_to_policy_ms": {"p50": pct(policy_ms, 50), "p99": pct(policy_ms, 99), "n": len(policy_ms)},

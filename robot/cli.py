@@ -513,12 +513,20 @@ def bench_stack_cmd(
     episodes: Annotated[int, typer.Option(min=1)] = 5,
     policy: Annotated[str, typer.Option(help="'shipped', 'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
     json_path: Annotated[Path | None, typer.Option("--json")] = None,
+    camera: Annotated[str | None, typer.Option(help="Sim camera WxH instead of the profile's (e.g. 640x480).")] = None,
 ) -> None:
     """Camera frame timestamp -> safe command at the base through every process: p50/p99, deadline share."""
     from robot.bench_stack import bench_stack_latency
 
     _scenario_or_exit(scenario)
-    result = bench_stack_latency(scenario, episodes, policy=_resolve_policy(policy))
+    if camera is not None:
+        try:
+            width, height = (int(n) for n in camera.lower().split("x"))
+        except ValueError:
+            _fail(f"--camera {camera!r}: expected WxH, e.g. 640x480")
+        if not (16 <= width <= 1280 and 16 <= height <= 960):
+            _fail(f"--camera {camera}: 16..1280 x 16..960")
+    result = bench_stack_latency(scenario, episodes, policy=_resolve_policy(policy), camera=camera)
     console.print(result)
     if json_path:
         json_path.write_text(json.dumps(result, indent=2))

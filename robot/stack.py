@@ -90,8 +90,10 @@ class Stack:
     """Starts and stops the processes; `run_episodes` drives the episodes."""
 
     def __init__(self, scenario: str, policy: str | None, viewer: str = "none", record: Path | None = None,
-                 log_dir: Path | None = None) -> None:
+                 log_dir: Path | None = None, camera: str | None = None) -> None:
         self.scenario = scenario
+        self.camera = camera
+        """WxH for the sim camera instead of the profile's (benchmarks of what resolution costs)."""
         self.policy = policy
         self.viewer = viewer
         self.record = record
@@ -124,6 +126,8 @@ class Stack:
         env = {"SANAV_SIM_SCENARIO": self.scenario, "SANAV_SIM_SUPERVISOR_DECIDES_SUCCESS": "1"}
         if self.policy:
             env["SANAV_POLICY"] = self.policy
+        if self.camera:
+            env["SANAV_SIM_CAMERA"] = self.camera
         self._node("sim_world", env)
         self._node("safety", env)
         self._node("policy", env)

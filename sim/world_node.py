@@ -94,6 +94,8 @@ RANGE_FRAME = "ultrasonic_front"
 WORLD_FRAME = "world"
 SCENARIO_ENV = "SANAV_SIM_SCENARIO"
 SUPERVISOR_DECIDES_ENV = "SANAV_SIM_SUPERVISOR_DECIDES_SUCCESS"
+CAMERA_SIZE_ENV = "SANAV_SIM_CAMERA"
+"""WxH overriding the profile's camera size (`sanav bench stack --camera`)."""
 """When set, overrides the `scenario` option: how `sanav sim --scenario` reaches the world without a profile."""
 _SENSOR_STREAM = 0x5E75
 """Mixed into the sensor noise seed so it never shares a stream with the env's own generator."""
@@ -426,6 +428,11 @@ class SimWorldNode(Node):
             self.options["scenario"] = scenario
         if os.environ.get(SUPERVISOR_DECIDES_ENV) == "1":
             self.options["end_on_true_success"] = False
+        if size := os.environ.get(CAMERA_SIZE_ENV):
+            try:
+                self.options["width"], self.options["height"] = (int(n) for n in size.lower().split("x"))
+            except ValueError:
+                raise ValueError(f"${CAMERA_SIZE_ENV}={size!r}: expected WxH, e.g. 424x240") from None
         try:
             self.config = msgspec.convert(self.options, SimWorldOptions)
         except msgspec.ValidationError as exc:

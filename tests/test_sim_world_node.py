@@ -122,6 +122,12 @@ def test_options(monkeypatch: pytest.MonkeyPatch) -> None:
         SimWorldNode({"width": 4000})
     monkeypatch.setenv("SANAV_SIM_SCENARIO", "room_static")
     assert SimWorldNode({"scenario": "static4"}).config.scenario == "room_static", "how `sanav sim` passes it"
+    monkeypatch.setenv("SANAV_SIM_CAMERA", "212x120")  # how `sanav bench stack --camera` passes it
+    node = SimWorldNode({"width": 424, "height": 240})
+    assert (node.config.width, node.config.height) == (212, 120) == (node.camera.width, node.camera.height)
+    monkeypatch.setenv("SANAV_SIM_CAMERA", "wide")
+    with pytest.raises(ValueError, match="SANAV_SIM_CAMERA"):
+        SimWorldNode({})
 
 
 # --- the node in a child process -----------------------------------------------------------------------------

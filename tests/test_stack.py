@@ -88,7 +88,7 @@ def test_ctrl_c_or_sigterm_stops_every_node(tmp_path, stop_signal):
 def test_commands_carry_the_frame_stamp_through_policy_and_safety():
     from robot.bench_stack import bench_stack_latency
 
-    result = bench_stack_latency("easy_ahead", episodes=1, policy="scripted")
+    result = bench_stack_latency("easy_ahead", episodes=1, policy="scripted", camera="212x120")
     safe, proposals = result["frame_to_safe_ms"], result["frame_to_policy_ms"]
     assert safe["n"] > 5 and proposals["n"] > 5
     # Both ages are positive and bounded; per frame, the base sees a command after the policy sent it (the
@@ -96,7 +96,12 @@ def test_commands_carry_the_frame_stamp_through_policy_and_safety():
     assert 0.0 < proposals["p50"] < 1000.0 and 0.0 < safe["p50"] < 1000.0
     assert 0.0 <= result["policy_deadline_met_share"] <= 1.0
     stages = result["stages_ms"]
-    assert set(stages) == {"camera", "policy", "safety"}
+    assert set(stages) == {"world", "start", "render", "put", "camera", "policy", "safety"}
     # The stages split the figure: each is positive and their medians add up to no more than the whole.
     assert all(stage["p50"] is not None and stage["p50"] > 0.0 for stage in stages.values())
     assert stages["camera"]["p50"] + stages["policy"]["p50"] <= proposals["p99"] + 1.0
+    # The world's share (stamp to the frame's publication) is part of the camera stage (stamp to arrival),
+    # and the render includes its publication.
+    assert stages["world"]["p50"] <= stages["camera"]["p50"] + 1.0
+    assert stages["put"]["p50"] <= stages["render"]["p50"] <= stages["world"]["p50"] + 5.0
+    assert result["camera"] == "212x120"
