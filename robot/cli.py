@@ -453,8 +453,10 @@ def bench_sim(
     table.add_column("median", justify="right")
     table.add_column("runs", justify="right")
     for key, value in result.items():
-        if isinstance(value, dict):
+        if isinstance(value, dict) and "median" in value:
             table.add_row(key, f"{value['median']:.1f}", ", ".join(f"{v:.0f}" for v in value["runs"]))
+        elif isinstance(value, dict):  # the camera frame: back-to-back and paced, ms
+            table.add_row(key, " / ".join(f"{v:.1f}" for v in value.values()), " / ".join(value))
     console.print(table)
     if json_path:
         json_path.write_text(json.dumps(result, indent=2))

@@ -97,3 +97,16 @@ def test_unknown_backends_are_refused() -> None:
         world.render_rgb(64, 48, camera="top", backend="prism")
     with pytest.raises(ValueError, match="colour_backend"):
         SimWorldOptions(colour_backend="vulkan")
+
+
+def test_bench_sim_command_prints_every_measure() -> None:
+    """`sanav bench sim` end to end at a small size: rates and the camera frame's two costs in its table."""
+    from typer.testing import CliRunner
+
+    from robot.cli import app
+
+    result = CliRunner().invoke(app, ["bench", "sim", "--runs", "1", "--steps", "20", "--scenario", "static4"])
+    assert result.exit_code == 0, result.output
+    for measure in ("env_steps_per_s (prism depth)", "rgb_frames_per_s (640x480, prism)",
+                    "sim_camera_frame_ms (424x240)"):
+        assert measure in result.output
