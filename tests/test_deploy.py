@@ -56,7 +56,7 @@ RATE_KEYS = {
     "policy": "policy_hz",
 }
 ROBOT = "burger"
-SIM_ONLY = {"episode", "episode/request", "sim/truth"}
+SIM_ONLY = {"episode", "episode/request", "sim/truth", "debug/sim_world"}
 """Topics of the simulator's world: nobody on the robot publishes them."""
 
 

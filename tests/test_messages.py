@@ -305,7 +305,7 @@ def test_topic_keys() -> None:
     assert topics.liveliness_key("burger", "safety") == "sanav/burger/node/safety"
     expected = {"camera/color", "camera/depth", "camera/info", "range/front", "odom", "target", "cmd/policy",
                 "cmd/safe", "safety/state", "estop", "episode", "heartbeat/{node}", "debug/policy", "base/fault",
-                "debug/safety", "episode/request", "sim/truth"}
+                "debug/safety", "episode/request", "sim/truth", "debug/sim_world"}
     assert set(topics.BY_SUFFIX) == expected and len(topics.TOPICS) == len(expected)
     assert all(topic.message in MESSAGE_TYPES for topic in topics.TOPICS)
     assert topics.CMD_SAFE.message is VelocityCommand and not topics.CMD_SAFE.qos.drop
