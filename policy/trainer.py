@@ -78,6 +78,11 @@ class TrainConfig:
     anchor_weight: float = 0.0
     """TD3 with init_from: weight of the pull back to the starting actor in the actor loss (`TD3Agent.set_anchor`;
     0 = plain TD3)."""
+    extra_scenarios: tuple[str, ...] = ()
+    """Other scenarios mixed into training at their full obstacle count (the curriculum stays on `scenario`),
+    so a policy trained mainly on dynamic12 also meets the rooms and the static and crossing layouts."""
+    extra_fraction: float = 0.0
+    """Share of episodes drawn (uniformly) from `extra_scenarios`."""
     episode_timeout_s: float | None = None
     """Shorter episodes for quick experiments; None keeps the paper's 30 s (evaluation always uses 30 s)."""
 
@@ -91,6 +96,8 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
     if unknown:
         raise ValueError(f"train config {path}: unknown key {sorted(unknown)[0]!r}; allowed: {', '.join(sorted(names))}")
     raw.update({k: v for k, v in overrides.items() if v is not None})
+    if "extra_scenarios" in raw:
+        raw["extra_scenarios"] = tuple(raw["extra_scenarios"])
     config = TrainConfig(**raw)
     if config.algo not in ALGOS:
         raise ValueError(f"algo {config.algo!r}: expected one of {', '.join(ALGOS)}")
@@ -100,6 +107,8 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
         raise ValueError("anchor_weight pulls a TD3 actor back to its init_from policy: it needs both")
     if config.anchor_weight < 0:
         raise ValueError(f"anchor_weight {config.anchor_weight}: expected >= 0")
+    if not 0.0 <= config.extra_fraction <= 1.0 or (config.extra_fraction > 0.0) != bool(config.extra_scenarios):
+        raise ValueError("extra_fraction in [0, 1], and > 0 exactly when extra_scenarios are given")
     if config.critic_warmup_updates < 0:
         raise ValueError(f"critic_warmup_updates {config.critic_warmup_updates}: expected >= 0")
     return config
@@ -137,6 +146,9 @@ class Trainer:
         limits = EpisodeLimits(timeout_s=config.episode_timeout_s) if config.episode_timeout_s else DEFAULT_LIMITS
         self.env = CrowdNavEnv(scenario=config.scenario, limits=limits)
         self.eval_env = CrowdNavEnv(scenario=config.scenario)
+        self.extra_envs = [CrowdNavEnv(scenario=name, limits=limits) for name in config.extra_scenarios]
+        self._episode_env = self.env
+        """The env of the running episode: `env` (the curriculum's) or one of `extra_envs`."""
         self.agent = make_agent(config, self.env.spec_obs)
         if config.init_from and not resume:
             self._init_from(config.init_from)
@@ -205,7 +217,7 @@ class Trainer:
         budget_s = cfg.hours * 3600.0 if cfg.hours else math.inf
         base_clock = self.state.wall_clock_s
         self.env.set_obstacle_count(self.state.obstacle_count)
-        obs, _ = self.env.reset(seed=int(self.rng.integers(1 << 31)))
+        obs = self._next_episode()
         episode_return = 0.0
         update_debt = 0.0
         bar = tqdm(total=cfg.total_steps, initial=self.state.env_steps, unit="step", file=sys.stderr,
@@ -217,7 +229,7 @@ class Trainer:
                 stopped_by = "hours"
                 break
             action = self._act(obs)
-            next_obs, reward, terminated, truncated, info = self.env.step(action)
+            next_obs, reward, terminated, truncated, info = self._episode_env.step(action)
             self.buffer.add(obs, action, reward, terminated, truncated, next_obs)
             self.state.env_steps += 1
             episode_return += reward
@@ -232,7 +244,7 @@ class Trainer:
                 self.state.wall_clock_s = base_clock + time.monotonic() - start  # the logs' clock is live
                 self._end_episode(info, episode_return)
                 episode_return = 0.0
-                obs, _ = self.env.reset(seed=int(self.rng.integers(1 << 31)))
+                obs = self._next_episode()
                 rate = np.mean(self.state.recent) if self.state.recent else 0.0
                 bar.set_postfix(ep=self.state.episodes, succ=f"{rate:.2f}", obst=self.state.obstacle_count,
                                 upd=self.state.updates)
@@ -255,15 +267,28 @@ class Trainer:
         return {"stopped_by": stopped_by, "env_steps": self.state.env_steps, "episodes": self.state.episodes,
                 "updates": self.state.updates, "wall_clock_s": self.state.wall_clock_s}
 
+    def _next_episode(self) -> dict[str, np.ndarray]:
+        """Reset the next episode's env: an extra scenario with probability `extra_fraction`, else the main one."""
+        cfg = self.config
+        self._episode_env = self.env
+        if self.extra_envs and self.rng.random() < cfg.extra_fraction:
+            self._episode_env = self.extra_envs[int(self.rng.integers(len(self.extra_envs)))]
+        obs, _ = self._episode_env.reset(seed=int(self.rng.integers(1 << 31)))
+        return obs
+
     def _end_episode(self, info: dict[str, Any], episode_return: float) -> None:
         cfg = self.config
         success = info.get("outcome") == "success"
         self.state.episodes += 1
-        self.state.recent.append(float(success))
-        self._log("train", {"episode": self.state.episodes, "env_steps": self.state.env_steps,
-                            "updates": self.state.updates, "return": episode_return, "outcome": info.get("outcome"),
-                            "obstacles": self.state.obstacle_count,
-                            "wall_clock_s": self.state.wall_clock_s})
+        main = self._episode_env is self.env
+        if main:  # the curriculum's window counts the scenario it grows
+            self.state.recent.append(float(success))
+        row = {"episode": self.state.episodes, "env_steps": self.state.env_steps, "updates": self.state.updates,
+               "return": episode_return, "outcome": info.get("outcome"), "obstacles": self.state.obstacle_count,
+               "wall_clock_s": self.state.wall_clock_s}
+        if cfg.extra_scenarios:  # only then: run folders without the column keep their header
+            row["scenario"] = self._episode_env.scenario.name
+        self._log("train", row)
         window = list(self.state.recent)[-cfg.curriculum_window :]
         if (
             cfg.curriculum

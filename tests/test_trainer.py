@@ -133,6 +133,23 @@ def test_fine_tune_acts_with_the_policy_and_warms_the_critic_up(tmp_path):
     assert all(torch.equal(v, reference[k]) for k, v in anchored.agent.anchor.state_dict().items())
 
 
+def test_extra_scenarios_are_mixed_in_and_leave_the_curriculum_window_alone(tmp_path):
+    import csv
+
+    config = _config(total_steps=400, extra_scenarios=("static4",), extra_fraction=0.5, curriculum_window=1000,
+                     episode_timeout_s=3.0)
+    trainer = Trainer(config, tmp_path / "run")
+    trainer.run(progress=False)
+    rows = list(csv.DictReader((tmp_path / "run" / "train_log.csv").open()))
+    names = [row["scenario"] for row in rows]
+    assert set(names) == {"easy_ahead", "static4"}, names
+    assert len(trainer.state.recent) == names.count("easy_ahead")  # the window counts the curriculum's scenario
+    with pytest.raises(ValueError, match="extra_fraction"):
+        load_train_config(None, extra_fraction=0.3)
+    with pytest.raises(ValueError, match="extra_fraction"):
+        load_train_config(None, extra_scenarios=("static4",))
+
+
 def test_plot_runs_draws_rl_and_distillation_logs(tmp_path):
     """The ablation figure reads both log kinds: a trainer's eval/train CSVs and a distiller's rounds."""
     from policy.trainer import plot_runs
