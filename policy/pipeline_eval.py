@@ -19,10 +19,13 @@ from sim.world_node import camera_images
 
 def sim_profile_camera() -> D435Config:
     """The sim profile's camera ([nodes.sim_world] width, height), so the twin renders what the stack does."""
-    from robot.runtime import load_profile
+    import msgspec
 
-    options = load_profile("sim").node_options("sim_world")
-    return D435Config(width=int(options.get("width", 640)), height=int(options.get("height", 480)))
+    from robot.runtime import load_profile
+    from sim.world_node import SimWorldOptions
+
+    options = msgspec.convert(load_profile("sim").node_options("sim_world"), SimWorldOptions)
+    return D435Config(width=options.width, height=options.height)
 
 
 SIM_CAMERA = sim_profile_camera()

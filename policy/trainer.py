@@ -86,6 +86,20 @@ class TrainConfig:
     episode_timeout_s: float | None = None
     """Shorter episodes for quick experiments; None keeps the paper's 30 s (evaluation always uses 30 s)."""
 
+    def __post_init__(self) -> None:
+        """Checked here, so a config built in code is held to what a TOML file is."""
+        self.extra_scenarios = tuple(self.extra_scenarios)  # TOML gives a list
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo {self.algo!r}: expected one of {', '.join(ALGOS)}")
+        if self.algo == "dqn-san" and (self.critic_warmup_updates or self.freeze_encoder):
+            raise ValueError("critic_warmup_updates and freeze_encoder are TD3 options; dqn-san has no actor")
+        if self.anchor_weight and (self.algo == "dqn-san" or not self.init_from):
+            raise ValueError("anchor_weight pulls a TD3 actor back to its init_from policy: it needs both")
+        if self.anchor_weight < 0 or self.critic_warmup_updates < 0:
+            raise ValueError("anchor_weight and critic_warmup_updates must be >= 0")
+        if not 0.0 <= self.extra_fraction <= 1.0 or (self.extra_fraction > 0.0) != bool(self.extra_scenarios):
+            raise ValueError("extra_fraction in [0, 1], and > 0 exactly when extra_scenarios are given")
+
 
 def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
     raw: dict[str, Any] = {}
@@ -96,22 +110,7 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
     if unknown:
         raise ValueError(f"train config {path}: unknown key {sorted(unknown)[0]!r}; allowed: {', '.join(sorted(names))}")
     raw.update({k: v for k, v in overrides.items() if v is not None})
-    if "extra_scenarios" in raw:
-        raw["extra_scenarios"] = tuple(raw["extra_scenarios"])
-    config = TrainConfig(**raw)
-    if config.algo not in ALGOS:
-        raise ValueError(f"algo {config.algo!r}: expected one of {', '.join(ALGOS)}")
-    if config.algo == "dqn-san" and (config.critic_warmup_updates or config.freeze_encoder):
-        raise ValueError("critic_warmup_updates and freeze_encoder are TD3 options; dqn-san has no actor")
-    if config.anchor_weight and (config.algo == "dqn-san" or not config.init_from):
-        raise ValueError("anchor_weight pulls a TD3 actor back to its init_from policy: it needs both")
-    if config.anchor_weight < 0:
-        raise ValueError(f"anchor_weight {config.anchor_weight}: expected >= 0")
-    if not 0.0 <= config.extra_fraction <= 1.0 or (config.extra_fraction > 0.0) != bool(config.extra_scenarios):
-        raise ValueError("extra_fraction in [0, 1], and > 0 exactly when extra_scenarios are given")
-    if config.critic_warmup_updates < 0:
-        raise ValueError(f"critic_warmup_updates {config.critic_warmup_updates}: expected >= 0")
-    return config
+    return TrainConfig(**raw)
 
 
 def make_agent(config: TrainConfig, spec):
@@ -280,8 +279,7 @@ class Trainer:
         cfg = self.config
         success = info.get("outcome") == "success"
         self.state.episodes += 1
-        main = self._episode_env is self.env
-        if main:  # the curriculum's window counts the scenario it grows
+        if self._episode_env is self.env:  # the curriculum's window counts the scenario it grows
             self.state.recent.append(float(success))
         row = {"episode": self.state.episodes, "env_steps": self.state.env_steps, "updates": self.state.updates,
                "return": episode_return, "outcome": info.get("outcome"), "obstacles": self.state.obstacle_count,

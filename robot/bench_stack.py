@@ -61,12 +61,10 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
 
     def on_world(msg) -> None:
         values = msg.values
-        if "publish_lag_ms" in values and "render_ms" in values:
-            with lock:
-                stages["world"].append(values["publish_lag_ms"])
-                stages["render"].append(values["render_ms"])
-                stages["put"].append(values.get("put_ms", 0.0))
-                stages["start"].append(values.get("start_lag_ms", 0.0))
+        with lock:
+            for stage, key in (("world", "publish_lag_ms"), ("render", "render_ms"), ("put", "put_ms"),
+                               ("start", "start_lag_ms")):
+                stages[stage].append(values[key])
 
     stack = Stack(scenario, policy, camera=camera)
     try:

@@ -46,6 +46,15 @@ def _scenario_or_exit(name: str):
         _fail(str(exc))
 
 
+def _frame_size_or_exit(text: str) -> tuple[int, int]:
+    from sim.d435 import parse_frame_size
+
+    try:
+        return parse_frame_size(text)
+    except ValueError as exc:
+        _fail(f"--camera: {exc}")
+
+
 @app.command()
 def scenarios() -> None:
     """List the built-in scenarios (a TOML file with the same keys defines your own)."""
@@ -196,13 +205,7 @@ def eval_cmd(
     if camera is not None:
         if not pipeline:
             _fail("--camera sizes the rendered frames of --pipeline; add --pipeline")
-        try:
-            width, height = (int(n) for n in camera.lower().split("x"))
-            pipeline_camera = (width, height)
-            if not (16 <= width <= 1280 and 16 <= height <= 960):
-                raise ValueError
-        except ValueError:
-            _fail(f"--camera {camera!r}: expected WxH within 16..1280 x 16..960, e.g. 424x240")
+        pipeline_camera = _frame_size_or_exit(camera)
     env_kwargs = {}
     if not noise:
         env_kwargs["camera"] = D435Config().noiseless()
@@ -522,12 +525,7 @@ def bench_stack_cmd(
 
     _scenario_or_exit(scenario)
     if camera is not None:
-        try:
-            width, height = (int(n) for n in camera.lower().split("x"))
-        except ValueError:
-            _fail(f"--camera {camera!r}: expected WxH, e.g. 640x480")
-        if not (16 <= width <= 1280 and 16 <= height <= 960):
-            _fail(f"--camera {camera}: 16..1280 x 16..960")
+        _frame_size_or_exit(camera)
     result = bench_stack_latency(scenario, episodes, policy=_resolve_policy(policy), camera=camera)
     console.print(result)
     if json_path:

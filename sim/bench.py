@@ -6,8 +6,8 @@ because this machine is shared and noisy.
 
 The sim camera's frame (colour, depth model, z16, as the world node publishes it) is timed back-to-back and
 paced at the camera's 10 Hz with the process asleep in between, because the second is what the stack pays:
-on this machine a frame after a 100 ms sleep costs 2-3 times a back-to-back one (caches gone cold), which is
-why the sim profile renders 424x240.
+on this machine a frame after a 100 ms sleep cost 1.8-2.7 times a back-to-back one (caches gone cold), which
+is why the sim profile renders 424x240.
 """
 
 from __future__ import annotations

@@ -13,6 +13,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
+MAX_FRAME_WIDTH, MAX_FRAME_HEIGHT = 1280, 960
+"""The largest colour frame the simulated camera renders (MuJoCo's offscreen framebuffer)."""
+
+
+def parse_frame_size(text: str) -> tuple[int, int]:
+    """"WxH" (e.g. "424x240") as (width, height) within 16..1280 x 16..960; ValueError says what is wrong."""
+    try:
+        width, height = (int(n) for n in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"frame size {text!r}: expected WxH, e.g. 424x240") from None
+    check_frame_size(width, height)
+    return width, height
+
+
+def check_frame_size(width: int, height: int) -> None:
+    if not (16 <= width <= MAX_FRAME_WIDTH and 16 <= height <= MAX_FRAME_HEIGHT):
+        raise ValueError(f"camera size {width}x{height}: 16..{MAX_FRAME_WIDTH} x 16..{MAX_FRAME_HEIGHT} "
+                         "(MuJoCo's framebuffer)")
+
 
 @dataclass(frozen=True)
 class D435Config:

@@ -414,7 +414,12 @@ class World:
         unoccluded = frame.target_pixels_unoccluded
         return frame.depth, frame.label, (frame.target_pixels_visible / unoccluded if unoccluded else 0.0)
 
-    def _prism_colour(self, camera: D435Config, frame: DepthFrame | None = None) -> np.ndarray:
+    def paint_colour(self, camera: D435Config, frame: DepthFrame | None = None) -> np.ndarray:
+        """The analytic colour image; of `frame` when given (`camera_geometry`'s), else of a fresh render.
+
+        It reads the MuJoCo state and touches only the colour painters' cache and the analytic scene (which it
+        refreshes with the same positions `camera_geometry` wrote), so one other thread may run it while the
+        caller applies the depth model to the same frame."""
         from sim.prism_colour import ColourPainter
 
         key = (camera.width, camera.height, camera.hfov_deg)
@@ -442,11 +447,6 @@ class World:
         return render_depth(self._prism_scene(), cam, yaw, self._camera_rays(camera), camera.max_z_m * 2.0,
                             with_index=True)
 
-    def paint_colour(self, camera: D435Config, frame: DepthFrame) -> np.ndarray:
-        """Colour of `camera_geometry`'s frame. Reads the world, never writes it, so it may run on another
-        thread while the caller applies the depth model (the scene was built by `camera_geometry`)."""
-        return self._prism_colour(camera, frame)
-
     def _camera_rays(self, camera: D435Config) -> CameraRays:
         key = (camera.width, camera.height, camera.hfov_deg)
         rays = self._rays_cache.get(key)
@@ -463,7 +463,7 @@ class World:
         if backend == "prism":
             if camera != "d435":
                 raise ValueError("the prism colour backend renders the d435 camera only")
-            return self._prism_colour(D435Config(width=width, height=height))
+            return self.paint_colour(D435Config(width=width, height=height))
         if backend != "mujoco":
             raise ValueError(f"colour backend {backend!r}: expected 'mujoco' or 'prism'")
         # After mj_step the frame positions are those from before its integration (one physics step old):

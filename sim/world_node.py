@@ -75,7 +75,7 @@ from robot.topics import (
     SIM_TRUTH,
 )
 from safety.rules import DEFAULT_LIMITS
-from sim.d435 import D435Config, apply_depth_model
+from sim.d435 import D435Config, apply_depth_model, check_frame_size, parse_frame_size
 from sim.env import CrowdNavEnv
 from sim.layout import Layout
 from sim.scenarios import Scenario, ScenarioError, load_scenario
@@ -93,10 +93,10 @@ ODOM_FRAME = "odom"
 RANGE_FRAME = "ultrasonic_front"
 WORLD_FRAME = "world"
 SCENARIO_ENV = "SANAV_SIM_SCENARIO"
+"""When set, overrides the `scenario` option: how `sanav sim --scenario` reaches the world without a profile."""
 SUPERVISOR_DECIDES_ENV = "SANAV_SIM_SUPERVISOR_DECIDES_SUCCESS"
 CAMERA_SIZE_ENV = "SANAV_SIM_CAMERA"
 """WxH overriding the profile's camera size (`sanav bench stack --camera`)."""
-"""When set, overrides the `scenario` option: how `sanav sim --scenario` reaches the world without a profile."""
 _SENSOR_STREAM = 0x5E75
 """Mixed into the sensor noise seed so it never shares a stream with the env's own generator."""
 
@@ -130,8 +130,7 @@ class SimWorldOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The loop rate (default: `rates.ultrasonic_hz`, the fastest stream the world fakes)."""
 
     def __post_init__(self) -> None:
-        if not (16 <= self.width <= 1280 and 16 <= self.height <= 960):
-            raise ValueError(f"camera size {self.width}x{self.height}: 16..1280 x 16..960 (MuJoCo's framebuffer)")
+        check_frame_size(self.width, self.height)
         if not 0.0 < self.camera_hz <= 60.0:
             raise ValueError(f"camera_hz {self.camera_hz}: expected (0, 60]")
         if self.seed < 0 or self.episode < 0:
@@ -430,9 +429,9 @@ class SimWorldNode(Node):
             self.options["end_on_true_success"] = False
         if size := os.environ.get(CAMERA_SIZE_ENV):
             try:
-                self.options["width"], self.options["height"] = (int(n) for n in size.lower().split("x"))
-            except ValueError:
-                raise ValueError(f"${CAMERA_SIZE_ENV}={size!r}: expected WxH, e.g. 424x240") from None
+                self.options["width"], self.options["height"] = parse_frame_size(size)
+            except ValueError as exc:
+                raise ValueError(f"${CAMERA_SIZE_ENV}: {exc}") from None
         try:
             self.config = msgspec.convert(self.options, SimWorldOptions)
         except msgspec.ValidationError as exc:
