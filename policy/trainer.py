@@ -367,6 +367,9 @@ class Trainer:
         buffer_path = self.run_dir / "buffer.npz"
         if buffer_path.is_file():
             self.buffer = ReplayBuffer.load(buffer_path)
+            # An interim checkpoint is taken mid-episode; a run killed after it restarts with a fresh episode,
+            # so the interrupted one ends here (its last step bootstraps like a timeout) instead of refusing.
+            self.buffer.end_episode()
 
 
 def plot_learning_curve(run_dir: Path, out: Path) -> Path | None:

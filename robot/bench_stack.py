@@ -95,5 +95,5 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
             # render and depth model, then transport), arrival to the published proposal (wait, detector,
             # observation, actor), proposal to the safe command at the base (the safety hop); world and render
             # are the sim camera's share of the camera stage (debug/sim_world).
-            "stages_ms": {name: {"p50": pct(v, 50), "p99": pct(v, 99)} for name, v in stages.items()},
+            "stages_ms": {name: {"p50": pct(v, 50), "p99": pct(v, 99), "n": len(v)} for name, v in stages.items()},
         }

@@ -55,6 +55,24 @@ def test_resume_restores_networks_optimisers_rng_and_counters(tmp_path):
     assert plot_learning_curve(tmp_path, tmp_path / "again.png") is not None
 
 
+def test_resume_after_a_kill_that_followed_an_interim_checkpoint(tmp_path):
+    trainer = Trainer(_config(total_steps=130), tmp_path)
+    trainer.run(progress=False)
+    # An interim checkpoint lands mid-episode: the buffer it saves holds an episode still open. A kill after it
+    # leaves exactly that on disk.
+    obs, _ = trainer.env.reset(seed=7)
+    for _ in range(3):
+        action = trainer.env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = trainer.env.step(action)
+        trainer.buffer.add(obs, action, reward, terminated, truncated, next_obs)
+        obs = next_obs
+    assert trainer.buffer.open_episode[0]
+    trainer.save(with_buffer=True)
+    resumed = Trainer(_config(total_steps=200), tmp_path, resume=True)
+    assert not resumed.buffer.open_episode[0]
+    assert resumed.run(progress=False)["env_steps"] == 200
+
+
 def test_resume_refuses_another_algorithm(tmp_path):
     Trainer(_config(total_steps=130), tmp_path).run(progress=False)
     with pytest.raises(ValueError, match="algo is 'san-td3'"):
