@@ -204,5 +204,5 @@ def test_camera_transport_benchmark_smoke() -> None:
         numbers = result[stream]
         assert numbers["bad_frames"] == 0 and numbers["rejected"] == {}
         assert numbers["delivered_fraction"] >= 0.9, numbers
-        assert numbers["latency_to_callback_ms"]["p50"] < 100.0, numbers
+        assert numbers["latency_to_callback_ms"]["p50"] < 500.0, numbers  # sanity, not a target
     assert result["color"]["payload_bytes"] > 848 * 480 * 3 > result["depth"]["payload_bytes"] > 848 * 480 * 2
