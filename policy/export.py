@@ -6,6 +6,8 @@ The exported graph takes the observation arrays the policy service builds and re
 
 from __future__ import annotations
 
+import io
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,18 +16,22 @@ from torch import nn
 
 from policy.checkpoint import CheckpointError, load_agent
 from policy.networks import OBS_KEYS, ActionScaler
+from policy.san import attention_to_history
 
 INPUT_NAMES = list(OBS_KEYS)
 OUTPUT_NAME = "action"
+ATTENTION_NAME = "attention"
 
 
 class ExportedActor(nn.Module):
-    """Observation tensors in, raw action out; what runs on the robot."""
+    """Observation tensors in, raw action out (and, `with_attention`, the SAN's attention per history row, as
+    `TD3Agent.act(..., return_attention=True)` gives it to the dashboard); what runs on the robot."""
 
-    def __init__(self, encoder: nn.Module, actor: nn.Module) -> None:
+    def __init__(self, encoder: nn.Module, actor: nn.Module, with_attention: bool = False) -> None:
         super().__init__()
         self.encoder = encoder
         self.actor = actor
+        self.with_attention = with_attention
         scaler = ActionScaler()
         self.register_buffer("centre", torch.as_tensor(scaler.centre, dtype=torch.float32))
         self.register_buffer("half_range", torch.as_tensor(scaler.half_range, dtype=torch.float32))
@@ -33,7 +39,11 @@ class ExportedActor(nn.Module):
     def forward(self, depth, target, target_history, action_history, history_mask):
         obs = {"depth": depth, "target": target, "target_history": target_history,
                "action_history": action_history, "history_mask": history_mask}
-        return self.centre + self.actor(self.encoder(obs)).clamp(-1.0, 1.0) * self.half_range
+        features, weights = self.encoder(obs, return_attention=True)
+        action = self.centre + self.actor(features).clamp(-1.0, 1.0) * self.half_range
+        if not self.with_attention:
+            return action
+        return action, attention_to_history(weights, history_mask)
 
 
 def example_inputs(agent, batch: int = 1) -> tuple[torch.Tensor, ...]:
@@ -52,20 +62,31 @@ def example_inputs(agent, batch: int = 1) -> tuple[torch.Tensor, ...]:
     )
 
 
+def actor_onnx(algo: str, agent, out: str | Path | io.BytesIO, with_attention: bool = False) -> None:
+    """Write `agent`'s deployed actor as ONNX to a path or a buffer (batch dimension dynamic)."""
+    if algo not in ("san-td3", "td3"):
+        raise CheckpointError(f"export supports san-td3 and td3 actors, not {algo}")
+    with_attention = with_attention and agent.encoder.san is not None
+    model = ExportedActor(agent.encoder, agent.actor, with_attention).eval()
+    outputs = [OUTPUT_NAME, ATTENTION_NAME] if with_attention else [OUTPUT_NAME]
+    dynamic = {name: {0: "batch"} for name in [*INPUT_NAMES, *outputs]}
+    with torch.no_grad(), warnings.catch_warnings():
+        # The TorchScript exporter is deprecated in favour of dynamo's; it is the one that needs no onnxscript.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            model, example_inputs(agent, 2), out if isinstance(out, io.BytesIO) else str(out),
+            input_names=INPUT_NAMES, output_names=outputs, dynamic_axes=dynamic, opset_version=17, dynamo=False,
+        )
+
+
 def export_onnx(policy_path: str | Path, out_path: str | Path) -> Path:
     """Write the actor of a san-td3 / td3 policy checkpoint to ONNX (batch dimension dynamic)."""
     algo, agent = load_agent(policy_path)
     if algo not in ("san-td3", "td3"):
         raise CheckpointError(f"policy {policy_path}: export supports san-td3 and td3 actors, not {algo}")
-    model = ExportedActor(agent.encoder, agent.actor).eval()
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    dynamic = {name: {0: "batch"} for name in [*INPUT_NAMES, OUTPUT_NAME]}
-    with torch.no_grad():
-        torch.onnx.export(
-            model, example_inputs(agent, 2), str(out_path), input_names=INPUT_NAMES, output_names=[OUTPUT_NAME],
-            dynamic_axes=dynamic, opset_version=17, dynamo=False,
-        )
+    actor_onnx(algo, agent, out_path)
     return out_path
 
 

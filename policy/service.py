@@ -89,7 +89,10 @@ class PolicyServiceOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     publish_target: bool = True
     """Publish the detection on `target` (the supervisor's success estimator reads it)."""
     torch_threads: int = 1
-    """Threads for a learned policy's forward pass (small networks: more threads only add overhead)."""
+    """Threads for a learned policy's forward pass, either backend (small networks: more only add overhead)."""
+    inference: str = "onnxruntime"
+    """How a learned policy runs: 'onnxruntime' (the actor exported at start-up; a third of torch's time per
+    step on this machine) or 'torch' (`TD3Agent.act`, as `sanav eval` runs it)."""
     latency_window: int = 1000
     """Ticks over which debug reports latency percentiles."""
 
@@ -104,6 +107,8 @@ class PolicyServiceOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
             raise ValueError("[nodes.policy] camera_timeout_s must be > 0")
         if not self.pair_tolerance_s >= 0.0:
             raise ValueError("[nodes.policy] pair_tolerance_s must be >= 0")
+        if self.inference not in INFERENCE_BACKENDS:
+            raise ValueError(f"[nodes.policy] inference {self.inference!r}: expected 'onnxruntime' or 'torch'")
         if self.detector not in ("cone", "yolo"):
             raise ValueError(f"[nodes.policy] detector {self.detector!r}: expected 'cone' or 'yolo'")
         if self.detector == "yolo" and not self.yolo_model:
@@ -173,16 +178,57 @@ class AgentRunner:
         return np.asarray(action), None if attention is None else np.asarray(attention)
 
 
-def load_runner(choice: str, torch_threads: int = 1, shipped: Path = SHIPPED_POLICY) -> PolicyRunner:
-    """'scripted', 'auto' (shipped checkpoint if it exists, else scripted) or a checkpoint path."""
+class OnnxAgentRunner(AgentRunner):
+    """A learned checkpoint run by onnxruntime: the same actor (exported at start-up, attention included),
+    a third of torch's time per step here (1.1 against 3.4 ms paced at 10 Hz on one core), which is frame
+    -to-base latency. The torch agent is kept only to build the graph."""
+
+    def __init__(self, path: str | Path, threads: int = 1) -> None:
+        import io
+
+        import onnxruntime as ort
+
+        from policy.export import ATTENTION_NAME, OUTPUT_NAME, actor_onnx
+
+        super().__init__(path, threads)
+        graph = io.BytesIO()
+        actor_onnx(self.algo, self.agent, graph, with_attention=True)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = options.inter_op_num_threads = threads
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        self.session = ort.InferenceSession(graph.getvalue(), options, providers=["CPUExecutionProvider"])
+        self._outputs = [out.name for out in self.session.get_outputs()]
+        assert self._outputs[0] == OUTPUT_NAME and self._outputs[1:] in ([], [ATTENTION_NAME])
+        self.name = f"{self.name} (onnxruntime)"
+
+    def act(self, obs: Observation) -> tuple[np.ndarray, np.ndarray | None]:
+        from policy.networks import OBS_KEYS
+        from policy.td3 import ACTION_HIGH, ACTION_LOW
+
+        feed = {key: np.asarray(obs[key], np.float32)[None] for key in OBS_KEYS}
+        results = self.session.run(self._outputs, feed)
+        action = np.clip(results[0][0], ACTION_LOW, ACTION_HIGH)
+        return action, results[1][0] if len(results) > 1 else None
+
+
+INFERENCE_BACKENDS = ("onnxruntime", "torch")
+
+
+def load_runner(choice: str, torch_threads: int = 1, shipped: Path = SHIPPED_POLICY,
+                inference: str = "onnxruntime") -> PolicyRunner:
+    """'scripted', 'auto' (shipped checkpoint if it exists, else scripted) or a checkpoint path; a checkpoint
+    runs on `inference` ('onnxruntime' or 'torch', the same actor to float precision)."""
+    if inference not in INFERENCE_BACKENDS:
+        raise ValueError(f"inference {inference!r}: expected one of {', '.join(INFERENCE_BACKENDS)}")
     if choice == "scripted":
         return ScriptedRunner()
     if choice == "auto":
-        if shipped.is_file():
-            return AgentRunner(shipped, torch_threads)
-        log.warning("policy: no shipped policy at %s, using the scripted controller", shipped)
-        return ScriptedRunner()
-    return AgentRunner(choice, torch_threads)
+        if not shipped.is_file():
+            log.warning("policy: no shipped policy at %s, using the scripted controller", shipped)
+            return ScriptedRunner()
+        choice = str(shipped)
+    runner = OnnxAgentRunner if inference == "onnxruntime" else AgentRunner
+    return runner(choice, torch_threads)
 
 
 def make_detector(options: PolicyServiceOptions) -> Detector:
@@ -462,7 +508,7 @@ class PolicyServiceNode(Node):
         if not math.isclose(self.control_period_s, CONTROL_PERIOD_S, rel_tol=1e-6):
             log.warning("policy: control at %.3g Hz, but the policy was trained at %.3g Hz", control_hz,
                         1.0 / CONTROL_PERIOD_S)
-        runner = load_runner(settings.policy, settings.torch_threads)
+        runner = load_runner(settings.policy, settings.torch_threads, inference=settings.inference)
         log.info("policy: using %s, detector %s, %g Hz control (%s-triggered), camera timeout %.2f s", runner.name,
                  settings.detector, 1.0 / self.control_period_s, settings.trigger, self._camera_timeout_s)
         self.core = PolicyCore(runner, make_detector(settings), settings.target_classes, settings.min_score)
@@ -633,6 +679,7 @@ __all__ = [
     "ScriptedRunner",
     "TickOutput",
     "load_runner",
+    "OnnxAgentRunner",
     "parse_options",
     "target_reading",
 ]

@@ -31,7 +31,8 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
     policy_ms: list[float] = []
 
     seen: set[int] = set()
-    stages: dict[str, list[float]] = {"world": [], "start": [], "render": [], "put": [], "camera": [], "policy": []}
+    stages: dict[str, list[float]] = {"world": [], "start": [], "render": [], "put": [], "camera": [], "policy": [],
+                                      "wait": [], "detect": [], "observe": [], "act": []}
     policy_recv: dict[int, int] = {}
 
     def on_safe(msg: VelocityCommand) -> None:
@@ -58,6 +59,11 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
             with lock:
                 stages["camera"].append(values["transport_ms"])
                 stages["policy"].append(values["latency_ms"] - values["transport_ms"])
+                # The policy stage's parts: colour arrival to the tick (the depth frame, the tick's wake-up),
+                # then the core's three steps; what is left of it is publishing.
+                stages["wait"].append(values["frame_age_ms"] - values["transport_ms"])
+                for part in ("detect", "observe", "act"):
+                    stages[part].append(values[f"{part}_ms"])
 
     def on_world(msg) -> None:
         values = msg.values

@@ -49,7 +49,7 @@ from sim.observation import (
 )
 from sim.reward import RewardConfig, RewardInputs, reward_terms
 from sim.scenarios import Scenario, load_scenario
-from sim.world import LABEL_OBSTACLE, LABEL_TARGET, LABEL_WALL, World, WorldConfig
+from sim.world import LABEL_OBSTACLE, LABEL_TARGET, LABEL_WALL, Gaps, World, WorldConfig
 
 PEDESTRIAN_NEAR_M = 0.45
 PEDESTRIAN_FAR_M = 1.2
@@ -85,6 +85,16 @@ class EpisodeStats:
             "time_within_0.45m_s": self.time_close_pedestrian_s,
             "time_within_1.2m_s": self.time_near_pedestrian_s,
         }
+
+
+@dataclass(frozen=True)
+class _PendingStep:
+    """What `advance` leaves for `complete_step`."""
+
+    action: np.ndarray
+    previous_gaps: Gaps
+    before_xy: np.ndarray
+    outcome: Outcome | None
 
 
 class CrowdNavEnv(gym.Env):
@@ -127,6 +137,7 @@ class CrowdNavEnv(gym.Env):
         self._motion: ObstacleMotion | None = None
         self._stats = EpisodeStats()
         self._outcome: Outcome | None = None
+        self._pending: _PendingStep | None = None
 
     # -- configuration -----------------------------------------------------------------------------------
     def set_obstacle_count(self, count: int) -> None:
@@ -148,6 +159,7 @@ class CrowdNavEnv(gym.Env):
         self._action_history[:] = 0.0
         self._mask[:] = 0.0
         self._outcome = None
+        self._pending = None
         gaps = self.world.gaps()
         self._gaps = gaps
         self._stats = EpisodeStats(optimal_path_m=max(gaps.target - self.limits.success_gap_m, 0.0))
@@ -157,22 +169,41 @@ class CrowdNavEnv(gym.Env):
         self._last_detection = detection
         return self._observation(depth, detection), self._info(detection)
 
-    def step(self, action):
+    def advance(self, action) -> Outcome | None:
+        """The first half of `step`: one control period of the world (robot, pedestrians, physics) and the
+        episode's outcome. `complete_step` must follow before the next `advance`; the stack's sim world calls it
+        after its own camera frame, so the policy's depth render and emulated detection (about a millisecond)
+        are not between that frame's stamp and its render. The random stream is that of `step`."""
         if self._motion is None:
             raise RuntimeError("call reset() before step()")
         if self._outcome is not None:
             raise RuntimeError("episode has ended: call reset()")
+        if self._pending is not None:
+            raise RuntimeError("advance() twice: call complete_step() in between")
         act = np.asarray(action, dtype=np.float32).reshape(2)
         if not np.all(np.isfinite(act)):
             act = np.zeros(2, np.float32)  # fail safe, as the supervisor does on the robot
         act = np.array([np.clip(act[0], V_MIN_MPS, V_MAX_MPS), np.clip(act[1], -W_MAX_RADPS, W_MAX_RADPS)], np.float32)
-        previous = self._gaps
-        before_xy = self.world.robot_pose[:2]
+        previous, before_xy = self._gaps, self.world.robot_pose[:2]
         self.world.step(act, self._motion.step(CONTROL_PERIOD_S))
         self._integrate_odometry()
-        gaps = self.world.gaps()
-        self._gaps = gaps
+        gaps = self._gaps = self.world.gaps()
         outcome = episode_outcome(gaps.target, gaps.obstacle, gaps.wall, self.world.time_s, self.limits)
+        self._pending = _PendingStep(act, previous, before_xy, outcome)
+        return outcome
+
+    @property
+    def step_pending(self) -> bool:
+        """An `advance` waits for its `complete_step`."""
+        return self._pending is not None
+
+    def complete_step(self):
+        """The second half of `step`: observation, reward, statistics; returns what `step` returns."""
+        pending = self._pending
+        if pending is None:
+            raise RuntimeError("complete_step() without advance()")
+        self._pending = None
+        act, previous, gaps, outcome = pending.action, pending.previous_gaps, self._gaps, pending.outcome
         detection, depth, label = self._sense()
         self._push_history(detection, act)
         clearance = min(gaps.obstacle, gaps.wall)
@@ -189,7 +220,7 @@ class CrowdNavEnv(gym.Env):
             ),
             self.reward_config,
         )
-        self._update_stats(before_xy, clearance, detection, act, gaps)
+        self._update_stats(pending.before_xy, clearance, detection, act, gaps)
         self._outcome = outcome
         self._last_detection = detection
         terminated = outcome in (Outcome.SUCCESS, Outcome.COLLISION_OBSTACLE, Outcome.COLLISION_WALL)
@@ -200,6 +231,10 @@ class CrowdNavEnv(gym.Env):
             info["outcome"] = outcome.value
             info["episode_stats"] = self._stats.summary()
         return self._observation(depth, detection), float(sum(terms.values())), terminated, truncated, info
+
+    def step(self, action):
+        self.advance(action)
+        return self.complete_step()
 
     def render(self):
         if self.render_mode == "rgb_array":

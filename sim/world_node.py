@@ -516,6 +516,10 @@ class SimWorldNode(Node):
             self._next_camera_s += self._camera_period_s
             if self._next_camera_s <= now:
                 self._next_camera_s = now + self._camera_period_s
+        if self.running and self.env.step_pending:
+            # The env's own sensing (its policy observation, which nothing here reads) after the frame, so it
+            # is not between the frame's stamp and its render; it keeps the env's random stream that of `step`.
+            self.env.complete_step()
 
     def teardown(self, ctx: NodeContext) -> None:
         if self.running:
@@ -611,12 +615,13 @@ class SimWorldNode(Node):
         world = self.env.world
         v, w = self.fresh_command(now_s)
         before = world.robot_pose
-        _obs, _reward, _terminated, _truncated, info = self.env.step(np.array([v, w], np.float32))
+        if self.env.step_pending:
+            self.env.complete_step()  # two steps in one tick (the loop fell behind): the first completes here
+        outcome = self.env.advance(np.array([v, w], np.float32))
         self.odometry.update(before, world.robot_pose, WORLD_PERIOD_S)
         self._odom.put(self.odometry.message(self._state_stamp_ns()))
-        outcome = info.get("outcome")
         if outcome is not None:
-            self._end(str(outcome))
+            self._end(outcome.value)
         self._publish_truth()
 
     def _publish_truth(self) -> None:

@@ -2,6 +2,7 @@
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 import sim
@@ -39,6 +40,34 @@ def test_same_seed_and_actions_give_the_same_episode():
             np.testing.assert_array_equal(fa[key], fb[key])
     frames_c, _ = _rollout(env_a, 8, actions)
     assert not np.array_equal(frames_a[0]["depth"], frames_c[0]["depth"])
+
+
+def test_advance_then_complete_step_is_step():
+    # The stack's sim world splits each step around its camera frame; the episode must stay the same.
+    stepped, split = CrowdNavEnv(scenario="dynamic4"), CrowdNavEnv(scenario="dynamic4")
+    stepped.reset(seed=11)
+    split.reset(seed=11)
+    rng = np.random.default_rng(0)
+    for _ in range(400):
+        action = np.array([rng.uniform(0.0, 0.5), rng.uniform(-1.0, 1.0)], np.float32)
+        want = stepped.step(action)
+        outcome = split.advance(action)
+        assert split.step_pending and (outcome.value if outcome else None) == want[4].get("outcome")
+        with pytest.raises(RuntimeError, match="complete_step"):
+            split.advance(action)
+        got = split.complete_step()
+        assert not split.step_pending
+        for key in want[0]:
+            np.testing.assert_array_equal(got[0][key], want[0][key])
+        assert got[1:4] == want[1:4]
+        np.testing.assert_array_equal(split.world.obstacle_xy, stepped.world.obstacle_xy)
+        if want[2] or want[3]:
+            break
+    assert outcome is not None
+    with pytest.raises(RuntimeError, match="call reset"):
+        split.advance(action)
+    with pytest.raises(RuntimeError, match="without advance"):
+        split.complete_step()
 
 
 def test_sync_and_async_vector_envs():

@@ -27,6 +27,7 @@ from policy.service import (
     AgentRunner,
     FrameBuffer,
     FrameError,
+    OnnxAgentRunner,
     PolicyCore,
     PolicyServiceNode,
     ScriptedRunner,
@@ -225,14 +226,38 @@ def test_learned_policy_gives_attention(tmp_path: Path, frames: Frames) -> None:
 
     path = tmp_path / "random_san_td3.pt"
     save_policy(path, "san-td3", TD3Agent(TD3Config()))
-    runner = load_runner(str(path))
-    assert isinstance(runner, AgentRunner) and runner.spec.depth_height == 48
-    core = PolicyCore(runner, ConeDetector())
-    for k in range(3):
-        out = core.tick(*frames.images(k + 1))
-    assert out.attention is not None and out.attention.shape == (20,)
-    assert np.all(out.attention[:-3] == 0.0) and np.all(out.attention[-3:] > 0.0), "padding rows get none"
-    assert V_MIN_MPS <= out.action[0] <= V_MAX_MPS and abs(out.action[1]) <= W_MAX_RADPS
+    outputs = {}
+    for inference in ("onnxruntime", "torch"):
+        runner = load_runner(str(path), inference=inference)
+        assert isinstance(runner, AgentRunner) and runner.spec.depth_height == 48
+        assert isinstance(runner, OnnxAgentRunner) == (inference == "onnxruntime")
+        core = PolicyCore(runner, ConeDetector())
+        for k in range(3):
+            out = core.tick(*frames.images(k + 1))
+        assert out.attention is not None and out.attention.shape == (20,)
+        assert np.all(out.attention[:-3] == 0.0) and np.all(out.attention[-3:] > 0.0), "padding rows get none"
+        assert V_MIN_MPS <= out.action[0] <= V_MAX_MPS and abs(out.action[1]) <= W_MAX_RADPS
+        outputs[inference] = out
+    # The two backends run one actor: the same command and attention to float precision.
+    np.testing.assert_allclose(outputs["onnxruntime"].action, outputs["torch"].action, atol=1e-5)
+    np.testing.assert_allclose(outputs["onnxruntime"].attention, outputs["torch"].attention, atol=1e-5)
+    with pytest.raises(ValueError, match="inference"):
+        load_runner(str(path), inference="tensorrt")
+
+
+def test_onnx_runner_matches_torch_on_the_shipped_policy_over_an_episode() -> None:
+    from policy.service import SHIPPED_POLICY
+
+    onnx_runner, torch_runner = (load_runner(str(SHIPPED_POLICY), inference=name) for name in ("onnxruntime", "torch"))
+    env = CrowdNavEnv(scenario="dynamic4")
+    obs, _ = env.reset(seed=3)
+    for _ in range(40):
+        (got, got_attention), (want, want_attention) = onnx_runner.act(obs), torch_runner.act(obs)
+        np.testing.assert_allclose(got, want, atol=1e-4)
+        np.testing.assert_allclose(got_attention, want_attention, atol=1e-5)
+        obs, _reward, terminated, truncated, _ = env.step(want)
+        if terminated or truncated:
+            break
 
 
 # --- a real node process -------------------------------------------------------------------------------------
