@@ -46,7 +46,6 @@ class ColourPainter:
         self.sky_level = np.broadcast_to(np.round(np.linspace(0.0, LEVELS - 1, h))[:, None], (h, w)).astype(np.uint16)
         self.floor_top = int(np.searchsorted(rays.v, 0.0, side="right"))
         """First row whose rays go down (the only rows that can see the floor)."""
-        self._column_index = np.broadcast_to(np.arange(w)[None, :], (h, w)).astype(np.intp)
         self._lut_key: bytes | None = None
         self._lut = np.zeros(0, np.uint32)
 
@@ -99,14 +98,16 @@ class ColourPainter:
         cls[label == wall_label] = 3
         n_cyl = len(scene.cyl_xy)
         if index is not None and n_cyl:
-            obstacle = (label == obstacle_label) & (index >= 0)
-            which = np.maximum(index, 0)
-            np.copyto(cls, (which % len(obstacle_rgb)).astype(np.uint8) + np.uint8(5), where=obstacle)
+            # Only the obstacles' pixels (a fraction of the frame): whole-frame passes here were a third of
+            # the painting's time.
+            pixels = np.flatnonzero((label == obstacle_label) & (index >= 0))
+            which = index.reshape(-1)[pixels].astype(np.intp)
+            cls.reshape(-1)[pixels] = (which % len(obstacle_rgb)).astype(np.uint8) + np.uint8(5)
             # Every pixel of a column that meets cylinder i meets it at the same point (vertical faces), so
             # the Lambert term from the head-on light is an (cylinders x columns) table.
             table = self._cylinder_facing(scene, cam_x, cam_y, dir_x, dir_y)
-            lit = np.take(table, which.astype(np.intp) * w + self._column_index)
-            np.copyto(shade, AMBIENT + HEADLIGHT * lit, where=obstacle)
+            lit = table[which * w + pixels % w]
+            shade.reshape(-1)[pixels] = AMBIENT + HEADLIGHT * lit
         target = label == target_label
         if scene.cone is not None and frame.target_pixels_visible:
             rows = np.flatnonzero(target.any(axis=1))

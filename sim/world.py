@@ -220,6 +220,17 @@ class World:
         self.time_s = 0.0
         mujoco.mj_forward(self.model, self.data)
 
+    def place(self, layout: Layout) -> None:
+        """Put robot, target and obstacles where `layout` says, for a world that only renders analytically
+        (the sim camera's): no physics reset, no `mj_forward`, the analytic scene kept. A third of a millisecond a frame less than `reset`, more on a cold cache."""
+        count = len(layout.obstacle_xy)
+        if count > self.max_obstacles:
+            raise ValueError(f"layout has {count} obstacles, the world was built for {self.max_obstacles}")
+        self.data.qpos[self.qpos_adr] = [layout.robot_xy[0], layout.robot_xy[1], layout.robot_yaw]
+        self.target_xy = np.asarray(layout.target_xy, dtype=float).copy()
+        self.active_obstacles = count  # `_prism_scene` rebuilds on a new count, else moves its cylinders
+        self.obstacle_xy = np.asarray(layout.obstacle_xy, dtype=float).copy()
+
     def _place_obstacles(self, xy: np.ndarray) -> None:
         if self.active_obstacles:
             self.data.mocap_pos[self.obstacle_mocap[: self.active_obstacles], :2] = xy

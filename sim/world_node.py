@@ -384,7 +384,11 @@ class CameraWorker:
         started = time.monotonic()
         started_ns = time.time_ns()
         pose = snapshot.robot_pose
-        world.reset(Layout(pose[:2].copy(), float(pose[2]), snapshot.target_xy, snapshot.obstacle_xy))
+        layout = Layout(pose[:2].copy(), float(pose[2]), snapshot.target_xy, snapshot.obstacle_xy)
+        if self.colour_backend == "prism":
+            world.place(layout)  # analytic colour and depth read only the positions
+        else:
+            world.reset(layout)
         stamp = snapshot.stamp_ns
         colour, depth = camera_images(world, self.camera, self.rng, stamp, self.colour_backend, self._colour_pool)
         rendered = time.monotonic()

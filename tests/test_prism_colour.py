@@ -110,3 +110,35 @@ def test_bench_sim_command_prints_every_measure() -> None:
     for measure in ("env_steps_per_s (prism depth)", "rgb_frames_per_s (640x480, prism)",
                     "sim_camera_frame_ms (424x240)"):
         assert measure in result.output
+
+
+def test_a_placed_render_world_draws_what_a_reset_one_draws() -> None:
+    # The sim camera's own world is placed at each snapshot (no physics reset); its frames must not change.
+    from sim.layout import Layout
+    from sim.world import World
+
+    env = CrowdNavEnv(scenario="dynamic8")
+    env.reset(seed=4)
+    placed, reset = World(env.scenario, max_obstacles=env.world.max_obstacles), None
+    camera = D435Config(width=212, height=120)
+    rng = np.random.default_rng(1)
+    for step in range(25):
+        world = env.world
+        layout = Layout(world.robot_pose[:2].copy(), float(world.robot_pose[2]), world.target_xy,
+                        world.obstacle_xy[: world.active_obstacles])
+        placed.place(layout)
+        reset = reset or World(env.scenario, max_obstacles=env.world.max_obstacles)
+        reset.reset(layout)
+        a, b = placed.camera_geometry(camera), reset.camera_geometry(camera)
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_array_equal(placed.paint_colour(camera, a), reset.paint_colour(camera, b))
+        if step == 10:
+            env.set_obstacle_count(3)
+            env.reset(seed=5)  # a new count: the placed world's analytic scene follows it
+        else:
+            *_, terminated, truncated, _info = env.step(np.array([rng.uniform(0.0, 0.4), rng.uniform(-1.0, 1.0)],
+                                                                  np.float32))
+            if terminated or truncated:
+                env.reset(seed=6 + step)
+    placed.close()
+    reset.close()
