@@ -96,7 +96,8 @@ def test_commands_carry_the_frame_stamp_through_policy_and_safety():
     assert 0.0 < proposals["p50"] < 1000.0 and 0.0 < safe["p50"] < 1000.0
     assert 0.0 <= result["policy_deadline_met_share"] <= 1.0
     stages = result["stages_ms"]
-    assert set(stages) == {"world", "start", "render", "put", "camera", "policy", "safety"}
+    assert set(stages) == {"world", "start", "render", "put", "camera", "policy", "wait", "detect", "observe", "act",
+                           "safety"}
     # Every stage was measured on this run. How the stages' medians compare with each other is a timing, and
     # timings are the benchmark's to report, not the suite's to assert (they differ on a loaded CI machine).
     for name, stage in stages.items():
