@@ -122,9 +122,10 @@ class SimWorldOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """"prism": colour painted from the analytic renderer (sim/prism_colour.py, ~5 ms for colour and depth at
     640x480); "mujoco": MuJoCo's renderer (20-80 ms a frame here, all of it between the frame's stamp and
     the policy)."""
-    colour_thread: bool = True
-    """Paint the analytic colour on a second thread while the loop's applies the depth model: a frame then
-    costs the longer of the two, and the frame's age at the policy drops by the shorter."""
+    colour_thread: bool = False
+    """Paint the analytic colour on a second thread while the loop's applies the depth model. Off: since the
+    obstacle painting works on its pixels only, the two threads mostly wait for each other's GIL (424x240,
+    one process: 4.1 against 2.4 ms a frame back-to-back, 6.7 against 6.3 ms paced at 10 Hz)."""
     info_period_s: float = 1.0
     rate_hz: float | None = None
     """The loop rate (default: `rates.ultrasonic_hz`, the fastest stream the world fakes)."""
