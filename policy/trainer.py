@@ -339,8 +339,9 @@ class Trainer:
             "agent": self.agent.state_dict(),
             "train_config": dataclasses.asdict(self.config),
             "train_state": pickle.dumps(self.state),
+            # No env states: every episode, main or extra scenario, is reset with a seed drawn from self.rng.
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state(),
-                    "python": random.getstate(), "env": self.env.np_random.bit_generator.state},
+                    "python": random.getstate()},
             "versions": versions(),
         }
         atomic_torch_save(state, self.run_dir / "checkpoint.pt")
