@@ -469,3 +469,12 @@ def test_node_survives_garbage_frames(tmp_path: Path, router: str, session: zeno
         code = stop_node(node)
         received.close()
     assert code == 0, node_log(tmp_path)
+
+
+def test_bench_times_both_backends_paced_and_back_to_back() -> None:
+    from policy.bench import service_decision_ms
+
+    result = service_decision_ms(calls=3, period_s=0.01)
+    assert set(result) == {f"{backend} {mode}" for backend in ("onnxruntime", "torch")
+                           for mode in ("back_to_back", "paced")}
+    assert all(value > 0.0 for value in result.values())
