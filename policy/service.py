@@ -91,8 +91,8 @@ class PolicyServiceOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     torch_threads: int = 1
     """Threads for a learned policy's forward pass, either backend (small networks: more only add overhead)."""
     inference: str = "onnxruntime"
-    """How a learned policy runs: 'onnxruntime' (the actor exported at start-up; a third of torch's time per
-    step on this machine) or 'torch' (`TD3Agent.act`, as `sanav eval` runs it)."""
+    """How a learned policy runs: 'onnxruntime' (the actor exported at start-up; 0.4 of torch's time per
+    decision here) or 'torch' (`TD3Agent.act`, as `sanav eval` runs it)."""
     latency_window: int = 1000
     """Ticks over which debug reports latency percentiles."""
 
@@ -179,9 +179,9 @@ class AgentRunner:
 
 
 class OnnxAgentRunner(AgentRunner):
-    """A learned checkpoint run by onnxruntime: the same actor (exported at start-up, attention included),
-    a third of torch's time per step here (1.1 against 3.4 ms paced at 10 Hz on one core), which is frame
-    -to-base latency. The torch agent is kept only to build the graph."""
+    """A learned checkpoint run by onnxruntime: the same actor (exported at start-up, attention included) in
+    0.4 of torch's time per decision, which is frame-to-base latency (`sanav bench policy`: 1.7 against 4.4 ms
+    paced at 10 Hz on one thread). The torch agent is kept only to build the graph."""
 
     def __init__(self, path: str | Path, threads: int = 1) -> None:
         import io
