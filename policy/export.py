@@ -82,11 +82,12 @@ def actor_onnx(algo: str, agent, out: str | Path | io.BytesIO, with_attention: b
 def export_onnx(policy_path: str | Path, out_path: str | Path) -> Path:
     """Write the actor of a san-td3 / td3 policy checkpoint to ONNX (batch dimension dynamic)."""
     algo, agent = load_agent(policy_path)
-    if algo not in ("san-td3", "td3"):
-        raise CheckpointError(f"policy {policy_path}: export supports san-td3 and td3 actors, not {algo}")
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    actor_onnx(algo, agent, out_path)
+    try:
+        actor_onnx(algo, agent, out_path)
+    except CheckpointError as exc:
+        raise CheckpointError(f"policy {policy_path}: {exc}") from None
     return out_path
 
 
