@@ -217,16 +217,32 @@ class Trainer:
         base_clock = self.state.wall_clock_s
         self.env.set_obstacle_count(self.state.obstacle_count)
         obs = self._next_episode()
-        episode_return = 0.0
-        update_debt = 0.0
         bar = tqdm(total=cfg.total_steps, initial=self.state.env_steps, unit="step", file=sys.stderr,
                    disable=not progress, desc=f"train {cfg.algo} {cfg.scenario}")
-        last_checkpoint = self.state.env_steps
-        stopped_by = "steps"
+        try:
+            stopped_by = self._loop(obs, start, base_clock, budget_s, bar, self.state.env_steps)
+        except KeyboardInterrupt:
+            # Ctrl-C (or the CLI's SIGTERM): save where it stands, so --resume loses nothing.
+            stopped_by = "interrupted"
+        bar.close()
+        if self.state.episodes and stopped_by != "interrupted":
+            self._evaluate()  # the last policy competes for best_policy.pt too
+        self.buffer.end_episode()
+        self.state.wall_clock_s = base_clock + time.monotonic() - start
+        self.save(with_buffer=cfg.save_buffer)
+        self.plot_curve()
+        return {"stopped_by": stopped_by, "env_steps": self.state.env_steps, "episodes": self.state.episodes,
+                "updates": self.state.updates, "wall_clock_s": self.state.wall_clock_s}
+
+    def _loop(self, obs: dict[str, np.ndarray], start: float, base_clock: float, budget_s: float, bar,
+              last_checkpoint: int) -> str:
+        """Steps, updates, evaluations and interim checkpoints until the steps or the hours run out."""
+        cfg = self.config
+        episode_return = 0.0
+        update_debt = 0.0
         while self.state.env_steps < cfg.total_steps:
             if time.monotonic() - start > budget_s:
-                stopped_by = "hours"
-                break
+                return "hours"
             action = self._act(obs)
             next_obs, reward, terminated, truncated, info = self._episode_env.step(action)
             self.buffer.add(obs, action, reward, terminated, truncated, next_obs)
@@ -256,15 +272,7 @@ class Trainer:
                 self.save(with_buffer=cfg.save_buffer)
                 last_checkpoint = self.state.env_steps
             bar.update(1)
-        bar.close()
-        if self.state.episodes:
-            self._evaluate()  # the last policy competes for best_policy.pt too
-        self.buffer.end_episode()
-        self.state.wall_clock_s = base_clock + time.monotonic() - start
-        self.save(with_buffer=cfg.save_buffer)
-        self.plot_curve()
-        return {"stopped_by": stopped_by, "env_steps": self.state.env_steps, "episodes": self.state.episodes,
-                "updates": self.state.updates, "wall_clock_s": self.state.wall_clock_s}
+        return "steps"
 
     def _next_episode(self) -> dict[str, np.ndarray]:
         """Reset the next episode's env: an extra scenario with probability `extra_fraction`, else the main one."""

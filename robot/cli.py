@@ -32,6 +32,18 @@ def _resolve_policy(policy: str) -> str:
     return _default_policy() if policy in ("shipped", "auto") else policy
 
 
+def _interrupt_on_sigterm() -> None:
+    """SIGTERM (a service manager's or `kill`'s stop) and SIGINT both raise KeyboardInterrupt, so a command cleans
+    up exactly as on Ctrl-C; SIGINT explicitly, because a shell starts background jobs with it ignored."""
+    import signal
+
+    def on_sigterm(_signum, _frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def _fail(message: str, code: int = 2) -> None:
     err_console.print(f"[bold red]error:[/] {message}", soft_wrap=True, highlight=False)
     raise typer.Exit(code)
@@ -130,14 +142,7 @@ def sim(
         console.print(f"episode {r.index + 1:3d} seed {r.seed}: {r.outcome:9s}{world} {r.time_s:5.1f} s, "
                       f"min clearance {r.min_clearance_m:.2f} m  {r.supervisor_reason}", highlight=False)
 
-    def on_sigterm(_signum, _frame):  # a service manager's stop: clean up exactly as on Ctrl-C
-        raise KeyboardInterrupt
-
-    import signal
-
-    signal.signal(signal.SIGTERM, on_sigterm)
-    # Ctrl-C explicitly too: a shell starts background jobs with SIGINT ignored, and Python then leaves it so.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    _interrupt_on_sigterm()
     code = 0
     try:
         stack.start()
@@ -325,6 +330,7 @@ def train(
         trainer = Trainer(cfg, run_dir, resume=resume)
     except (FileNotFoundError, ValueError) as exc:  # CheckpointError is a ValueError
         _fail(str(exc))
+    _interrupt_on_sigterm()  # a kill or Ctrl-C saves a checkpoint where the run stands (`stopped_by: interrupted`)
     result = trainer.run()
     console.print(result)
     console.print(f"policy: {run_dir / 'policy.pt'}; learning curve: {run_dir / 'learning_curve.png'}")

@@ -73,6 +73,24 @@ def test_resume_after_a_kill_that_followed_an_interim_checkpoint(tmp_path):
     assert resumed.run(progress=False)["env_steps"] == 200
 
 
+def test_an_interrupt_saves_a_checkpoint_that_resumes(tmp_path):
+    trainer = Trainer(_config(total_steps=10_000), tmp_path)
+    real_step, calls = trainer.env.step, []
+
+    def step_then_interrupt(action):
+        calls.append(1)
+        if len(calls) == 150:
+            raise KeyboardInterrupt  # Ctrl-C, or SIGTERM through the CLI's handler
+        return real_step(action)
+
+    trainer.env.step = step_then_interrupt  # type: ignore[method-assign]
+    result = trainer.run(progress=False)
+    assert result["stopped_by"] == "interrupted" and result["env_steps"] == 149
+    resumed = Trainer(_config(total_steps=200), tmp_path, resume=True)
+    assert resumed.state.env_steps == 149 and len(resumed.buffer) == len(trainer.buffer)
+    assert resumed.run(progress=False)["env_steps"] == 200
+
+
 def test_resume_refuses_another_algorithm(tmp_path):
     Trainer(_config(total_steps=130), tmp_path).run(progress=False)
     with pytest.raises(ValueError, match="algo is 'san-td3'"):
@@ -183,3 +201,27 @@ def test_plot_runs_draws_rl_and_distillation_logs(tmp_path):
     (dagger / "distill_log.csv").write_text("round,eval_success_dynamic12,wall_clock_s\n0,0.5,300\n1,0.7,600\n")
     out = plot_runs([("td3", rl), ("distilled", dagger)], tmp_path / "fig" / "runs.png")
     assert out.is_file() and out.stat().st_size > 10_000
+
+
+def test_sanav_train_saves_on_sigterm(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    config = tmp_path / "small.toml"
+    config.write_text("\n".join(['scenario = "easy_ahead"', "learning_starts = 100", "batch_size = 32",
+                                 "buffer_capacity = 5000", "num_threads = 1", "eval_every_episodes = 1000"]))
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "robot.cli", "train", "--config", str(config), "--run-dir",
+                             str(run_dir), "--steps", "1000000"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env={**os.environ, "COLUMNS": "200"})
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (run_dir / "train_log.csv").is_file():
+        time.sleep(0.2)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    assert "interrupted" in out and (run_dir / "checkpoint.pt").is_file() and (run_dir / "policy.pt").is_file()
