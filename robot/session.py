@@ -267,7 +267,9 @@ class TypedPublisher(Generic[M]):
         return bool(self._publisher.matching_status)
 
     def wait_for_subscribers(self, timeout_s: float = 5.0) -> bool:
-        """Block until a subscriber matches (a put before that reaches nobody); False on timeout."""
+        """Block until a subscriber matches (a put before that reaches nobody); False on timeout. A put just
+        after may still reach nobody while the router finishes the route (seen in about one test run in four),
+        so a one-shot message that must arrive needs an acknowledgement or a repeat."""
         deadline = time.monotonic() + timeout_s
         while not self.matched:
             if time.monotonic() >= deadline:

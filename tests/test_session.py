@@ -168,11 +168,22 @@ def test_subscriber_survives_garbage_and_callback_errors(clients: tuple[zenoh.Se
     key = CMD_POLICY.key(ROBOT)
     publisher = TypedPublisher(publisher_session, CMD_POLICY, ROBOT)
     assert publisher.wait_for_subscribers()
-    publisher_session.put(key, b"\xc1 not msgpack")
-    publisher_session.put(key, json.dumps({"v_mps": 0.2, "w_radps": 0.0}).encode())  # JSON is not the format
+    # The publisher can see its subscriber a moment before the router carries samples to it (seen here: nothing
+    # of four samples sent right after `wait_for_subscribers` arrived, about one run in four): probe until one
+    # arrives, let the stragglers land, then start from a clean slate.
+    assert wait_until(lambda: publisher.put(VelocityCommand(v_mps=0.0, w_radps=0.0)) or bool(commands))
+    time.sleep(0.3)
+    commands.clear()
+    assert subscriber.decoder.rejected_total == 0 and subscriber.callback_errors == 0
+    # Raw puts block rather than drop (zenoh's default for a put is to drop under congestion, as on a loaded
+    # CI machine): the test is about what the subscriber does with garbage, not about delivery.
+    block = zenoh.CongestionControl.BLOCK
+    publisher_session.put(key, b"\xc1 not msgpack", congestion_control=block)
+    publisher_session.put(key, json.dumps({"v_mps": 0.2, "w_radps": 0.0}).encode(), congestion_control=block)
     publisher.put(VelocityCommand(v_mps=0.1, w_radps=0.0))
     publisher.put(VelocityCommand(v_mps=0.2, w_radps=0.0))
-    assert wait_until(lambda: len(commands) == 2 and subscriber.decoder.rejected_total == 2)
+    assert wait_until(lambda: len(commands) == 2 and subscriber.decoder.rejected_total == 2), (
+        [command.v_mps for command in commands], subscriber.decoder.rejected)
     assert subscriber.decoder.rejected[RejectReason.MALFORMED] == 2
     assert subscriber.callback_errors == 1
     assert [command.v_mps for command in commands] == [0.1, 0.2]
