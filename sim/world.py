@@ -201,15 +201,9 @@ class World:
     def reset(self, layout: Layout) -> None:
         """Place everything for a new episode and zero all velocities."""
         mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[self.qpos_adr] = [layout.robot_xy[0], layout.robot_xy[1], layout.robot_yaw]
-        self.target_xy = np.asarray(layout.target_xy, dtype=float).copy()
+        self.place(layout)
         self._scene = None
         self.data.mocap_pos[self.target_mocap] = [*self.target_xy, 0.0]
-        count = len(layout.obstacle_xy)
-        if count > self.max_obstacles:
-            raise ValueError(f"layout has {count} obstacles, the world was built for {self.max_obstacles}")
-        self.active_obstacles = count
-        self.obstacle_xy = np.asarray(layout.obstacle_xy, dtype=float).copy()
         parked = np.stack(
             [PARK_XY + 3 * np.arange(self.max_obstacles), np.full(self.max_obstacles, PARK_XY)], -1
         )
@@ -221,8 +215,8 @@ class World:
         mujoco.mj_forward(self.model, self.data)
 
     def place(self, layout: Layout) -> None:
-        """Put robot, target and obstacles where `layout` says, for a world that only renders analytically
-        (the sim camera's): no physics reset, no `mj_forward`, the analytic scene kept. A third of a millisecond a frame less than `reset`, more on a cold cache."""
+        """Put robot, target and obstacles where `layout` says, and nothing else: what a world that only renders
+        analytically (the sim camera's) needs each frame, without `reset`'s physics reset and `mj_forward`."""
         count = len(layout.obstacle_xy)
         if count > self.max_obstacles:
             raise ValueError(f"layout has {count} obstacles, the world was built for {self.max_obstacles}")

@@ -124,8 +124,8 @@ class SimWorldOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     the policy)."""
     colour_thread: bool = False
     """Paint the analytic colour on a second thread while the loop's applies the depth model. Off: since the
-    obstacle painting works on its pixels only, the two threads mostly wait for each other's GIL (424x240,
-    one process: 4.1 against 2.4 ms a frame back-to-back, 6.7 against 6.3 ms paced at 10 Hz)."""
+    obstacle painting works on its pixels only, the two threads mostly wait for each other's GIL, and the
+    stack's render stage was slower with the thread (`sanav bench stack`, three runs each way)."""
     info_period_s: float = 1.0
     rate_hz: float | None = None
     """The loop rate (default: `rates.ultrasonic_hz`, the fastest stream the world fakes)."""
