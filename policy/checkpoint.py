@@ -117,7 +117,9 @@ def load_agent(path: str | Path, expect_network: NetworkConfig | None = None):
     data = read_policy_file(path)
     algo = data["algo"]
     if expect_network is not None:
-        diff = describe_mismatch(data["config"]["network"], dataclasses.asdict(expect_network))
+        # Through the dataclass, so a key added since with its default (san.depth_bins) is no mismatch.
+        saved = dataclasses.asdict(network_config_from_dict(data["config"]["network"]))
+        diff = describe_mismatch(saved, dataclasses.asdict(expect_network))
         if diff:
             raise CheckpointError(f"policy {path} does not fit: " + "; ".join(diff))
     agent = build_agent(algo, data["config"])

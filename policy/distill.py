@@ -28,6 +28,7 @@ from policy.checkpoint import save_policy
 from policy.networks import ActionScaler, obs_to_tensors
 from policy.replay_buffer import dequantise_depth, quantise_depth
 from policy.teacher import PrivilegedTeacher, TeacherConfig
+from sim.observation import PROFILE_BINS
 
 DEFAULT_MIX = ("dynamic12", "dynamic8", "dynamic4", "static4", "crossing8", "crossing12", "room_static",
                "room_crossing", "room_toward")
@@ -57,6 +58,9 @@ class DistillConfig:
     """With fov_aware_teacher: scenarios whose obstacles cut across the path keep the full teacher."""
     init_from: str | None = None
     """A san-td3 checkpoint to start the student from (continues an earlier distillation)."""
+    depth_memory: bool = False
+    """The student's SAN tokens carry each step's depth profile (`policy.san`); with `init_from` a student
+    without one is grown into one that acts exactly as it did (`grow_depth_memory`)."""
 
 
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -> PrivilegedTeacher:
@@ -75,6 +79,30 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -
         # (not how they move, except for fast walkers, who must be led), and keeping the way it turns.
         config = replace(config, fov_deg=env.camera.hfov_deg, use_velocity=fast, turn_consistency_weight=0.2)
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
+
+
+def grow_depth_memory(agent, spec):
+    """A copy of a san-td3 `agent` whose SAN also reads depth profiles, acting exactly as `agent` does.
+
+    Every weight is copied; the token embedding gains `PROFILE_BINS` input columns set to zero, so the new
+    inputs start with no effect and distillation teaches them what to mean.
+    """
+    from policy.checkpoint import build_agent
+
+    state = agent.state_dict()
+    config = dict(state["config"])
+    network = dict(config["network"])
+    network["san"] = {**network["san"], "depth_bins": PROFILE_BINS}
+    config["network"] = network
+    grown = build_agent("san-td3", config)
+    encoder = {k: v.clone() for k, v in agent.encoder.state_dict().items()}
+    old = encoder["san.embed.weight"]
+    encoder["san.embed.weight"] = torch.cat((old, old.new_zeros(old.shape[0], PROFILE_BINS)), dim=1)
+    grown.encoder.load_state_dict(encoder)
+    grown.encoder_target.load_state_dict(encoder)
+    grown.actor.load_state_dict(agent.actor.state_dict())
+    grown.actor_target.load_state_dict(agent.actor.state_dict())
+    return grown
 
 
 @dataclass
@@ -97,6 +125,7 @@ class Dataset:
             "target_history": np.zeros((n, 20, 3), np.float32),
             "action_history": np.zeros((n, 20, 2), np.float32),
             "history_mask": np.zeros((n, 20), np.float32),
+            "depth_history": np.zeros((n, 20, PROFILE_BINS), np.uint8),
             "label": np.zeros((n, 2), np.float32),
         }
 
@@ -105,6 +134,7 @@ class Dataset:
         self.arrays["depth"][i] = quantise_depth(obs["depth"], self.depth_max_m)
         for key in ("target", "target_history", "action_history", "history_mask"):
             self.arrays[key][i] = obs[key]
+        self.arrays["depth_history"][i] = np.rint(obs["depth_history"] * 255.0)  # 1/255 of 3 m: 12 mm
         self.arrays["label"][i] = label
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
@@ -113,6 +143,7 @@ class Dataset:
         idx = rng.integers(0, self.size, batch)
         obs = {k: self.arrays[k][idx] for k in ("target", "target_history", "action_history", "history_mask")}
         obs["depth"] = dequantise_depth(self.arrays["depth"][idx], self.depth_max_m)
+        obs["depth_history"] = self.arrays["depth_history"][idx].astype(np.float32) / 255.0
         return obs, self.arrays["label"][idx]
 
 
@@ -136,8 +167,11 @@ class Distiller:
             from policy.checkpoint import load_agent
 
             _algo, self.agent = load_agent(config.init_from)
+            if config.depth_memory and self.agent.encoder.san.config.depth_bins == 0:
+                self.agent = grow_depth_memory(self.agent, first.spec_obs)
         else:
-            self.agent = make_agent(TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn), first.spec_obs)
+            train_config = TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn, depth_memory=config.depth_memory)
+            self.agent = make_agent(train_config, first.spec_obs)
         self.scaler = ActionScaler()
         self.optimizer = torch.optim.Adam([*self.agent.encoder.parameters(), *self.agent.actor.parameters()], lr=config.lr)
         self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m)

@@ -18,9 +18,20 @@ from policy.checkpoint import CheckpointError, load_agent
 from policy.networks import OBS_KEYS, ActionScaler
 from policy.san import attention_to_history
 
-INPUT_NAMES = list(OBS_KEYS)
+INPUT_NAMES = list(OBS_KEYS[:5])
+"""The paper network's inputs; a network with a depth memory also takes `depth_history` (`input_names`)."""
 OUTPUT_NAME = "action"
 ATTENTION_NAME = "attention"
+
+
+def has_depth_memory(agent) -> bool:
+    san = agent.encoder.san
+    return san is not None and san.config.depth_bins > 0
+
+
+def input_names(agent) -> list[str]:
+    """The observation arrays `agent`'s exported actor takes, in order."""
+    return [*INPUT_NAMES, "depth_history"] if has_depth_memory(agent) else list(INPUT_NAMES)
 
 
 class ExportedActor(nn.Module):
@@ -36,9 +47,9 @@ class ExportedActor(nn.Module):
         self.register_buffer("centre", torch.as_tensor(scaler.centre, dtype=torch.float32))
         self.register_buffer("half_range", torch.as_tensor(scaler.half_range, dtype=torch.float32))
 
-    def forward(self, depth, target, target_history, action_history, history_mask):
+    def forward(self, depth, target, target_history, action_history, history_mask, depth_history=None):
         obs = {"depth": depth, "target": target, "target_history": target_history,
-               "action_history": action_history, "history_mask": history_mask}
+               "action_history": action_history, "history_mask": history_mask, "depth_history": depth_history}
         features, weights = self.encoder(obs, return_attention=True)
         action = self.centre + self.actor(features).clamp(-1.0, 1.0) * self.half_range
         if not self.with_attention:
@@ -53,13 +64,16 @@ def example_inputs(agent, batch: int = 1) -> tuple[torch.Tensor, ...]:
     generator = torch.Generator().manual_seed(0)
     mask = torch.ones(batch, n)
     mask[:, : n // 2] = 0.0
-    return (
+    inputs = (
         torch.rand(batch, h, w, generator=generator) * cfg.depth_max_m,
         torch.rand(batch, 7, generator=generator),
         torch.rand(batch, n, 3, generator=generator) * 2 - 1,
         torch.rand(batch, n, 2, generator=generator),
         mask,
     )
+    if has_depth_memory(agent):
+        inputs += (torch.rand(batch, n, cfg.san.depth_bins, generator=generator),)
+    return inputs
 
 
 def actor_onnx(algo: str, agent, out: str | Path | io.BytesIO, with_attention: bool = False) -> None:
@@ -69,13 +83,14 @@ def actor_onnx(algo: str, agent, out: str | Path | io.BytesIO, with_attention: b
     with_attention = with_attention and agent.encoder.san is not None
     model = ExportedActor(agent.encoder, agent.actor, with_attention).eval()
     outputs = [OUTPUT_NAME, ATTENTION_NAME] if with_attention else [OUTPUT_NAME]
-    dynamic = {name: {0: "batch"} for name in [*INPUT_NAMES, *outputs]}
+    names = input_names(agent)
+    dynamic = {name: {0: "batch"} for name in [*names, *outputs]}
     with torch.no_grad(), warnings.catch_warnings():
         # The TorchScript exporter is deprecated in favour of dynamo's; it is the one that needs no onnxscript.
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(
             model, example_inputs(agent, 2), out if isinstance(out, io.BytesIO) else str(out),
-            input_names=INPUT_NAMES, output_names=outputs, dynamic_axes=dynamic, opset_version=17, dynamo=False,
+            input_names=names, output_names=outputs, dynamic_axes=dynamic, opset_version=17, dynamo=False,
         )
 
 
@@ -101,5 +116,5 @@ def compare_with_torch(policy_path: str | Path, onnx_path: str | Path, batch: in
     with torch.no_grad():
         expected = model(*inputs).numpy()
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    got = session.run([OUTPUT_NAME], {name: t.numpy() for name, t in zip(INPUT_NAMES, inputs, strict=True)})[0]
+    got = session.run([OUTPUT_NAME], {name: t.numpy() for name, t in zip(input_names(agent), inputs, strict=True)})[0]
     return float(np.max(np.abs(got - expected)))

@@ -28,9 +28,11 @@ from sim.observation import (
     HIST_V,
     HIST_VISIBLE,
     HISTORY_LEN,
+    PROFILE_BINS,
     TARGET_FEATURES,
     TARGET_HISTORY_FEATURES,
     ObservationSpec,
+    depth_profile,
 )
 
 Observation = dict[str, np.ndarray]
@@ -87,6 +89,7 @@ class ObservationBuilder:
         self._target_history = np.zeros((history_len, TARGET_HISTORY_FEATURES), np.float32)
         self._action_history = np.zeros((history_len, 2), np.float32)
         self._mask = np.zeros(history_len, np.float32)
+        self._depth_history = np.zeros((history_len, PROFILE_BINS), np.float32)
         self._pending_action = np.zeros(2, np.float32)
         self.steps = 0
         """Readings pushed since the last reset."""
@@ -96,12 +99,15 @@ class ObservationBuilder:
         self._target_history[:] = 0.0
         self._action_history[:] = 0.0
         self._mask[:] = 0.0
+        self._depth_history[:] = 0.0
         self._pending_action[:] = 0.0
         self.steps = 0
 
-    def push(self, reading: TargetReading, action: np.ndarray) -> None:
-        """Shift the histories and append one (reading, action applied before it) row."""
-        for buffer in (self._target_history, self._action_history, self._mask):
+    def push(self, reading: TargetReading, action: np.ndarray, depth: np.ndarray | None = None) -> None:
+        """Shift the histories and append one (reading, action applied before it, depth profile) row.
+
+        `depth` is the policy's depth image of this tick; without it the profile row says "nothing near"."""
+        for buffer in (self._target_history, self._action_history, self._mask, self._depth_history):
             buffer[:-1] = buffer[1:]
         row = self._target_history[-1]
         # The env writes u, v of a missed detection as its zeros; a TargetReading.missing() has them at 0 too.
@@ -109,6 +115,7 @@ class ObservationBuilder:
         row[HIST_U], row[HIST_V], row[HIST_VISIBLE] = u, v, float(reading.visible)
         self._action_history[-1] = action
         self._mask[-1] = 1.0
+        self._depth_history[-1] = 1.0 if depth is None else depth_profile(depth)
         self.steps += 1
 
     def record_action(self, action: np.ndarray) -> np.ndarray:
@@ -118,7 +125,7 @@ class ObservationBuilder:
 
     def observe(self, depth: np.ndarray, reading: TargetReading) -> Observation:
         """Push this tick's reading (paired with the pending action) and return the observation."""
-        self.push(reading, self._pending_action)
+        self.push(reading, self._pending_action, depth)
         return self.observation(depth, reading)
 
     def observation(self, depth: np.ndarray, reading: TargetReading) -> Observation:
@@ -129,6 +136,7 @@ class ObservationBuilder:
             "target_history": self._target_history.copy(),
             "action_history": self._action_history.copy(),
             "history_mask": self._mask.copy(),
+            "depth_history": self._depth_history.copy(),
         }
 
 

@@ -11,7 +11,7 @@ What a slot stores: the depth frame as uint8 (quantised over [0, depth_max_m]: 2
 depth_max_m / 255 = 31.4 mm at 8 m, so the round-trip error is at most 15.7 mm; 0 stays 0 = no data;
 about 3.9 kB a step at 48x80, 4.4 kB with `shift_px=2`, so 10^6 steps take ~4 GB), the
 7-vector `target`, and only the *newest* row of each history (`target_history[-1]`, `action_history[-1]`,
-`history_mask[-1]`). The 20-row windows are rebuilt at sample time from the preceding slots of the same
+`history_mask[-1]`, `depth_history[-1]`, 64 bytes). The 20-row windows are rebuilt at sample time from the preceding slots of the same
 episode; rows before the episode's start come back as zeros with mask 0. This reproduces the env's windows
 exactly as long as the env's histories are a sliding window over this episode, zero-padded with mask 0 at
 its start; `add` checks the part of that it can check cheaply (a first observation has no valid row except
@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.observation import TARGET_FEATURES, TARGET_HISTORY_FEATURES, ObservationSpec
+from sim.observation import PROFILE_BINS, TARGET_FEATURES, TARGET_HISTORY_FEATURES, ObservationSpec
 
 ACTION_DIM = 2
 _FORMAT_VERSION = 1
@@ -91,6 +91,7 @@ class ReplayBuffer:
         self.newest_target_row = np.zeros((*shape, TARGET_HISTORY_FEATURES), np.float32)
         self.newest_action_row = np.zeros((*shape, ACTION_DIM), np.float32)
         self.newest_mask = np.zeros(shape, np.float32)
+        self.newest_profile_row = np.zeros((*shape, PROFILE_BINS), np.float32)
         self.action = np.zeros((*shape, ACTION_DIM), np.float32)
         self.reward = np.zeros(shape, np.float32)
         self.terminated = np.zeros(shape, bool)
@@ -116,6 +117,7 @@ class ReplayBuffer:
         "newest_target_row",
         "newest_action_row",
         "newest_mask",
+        "newest_profile_row",
         "action",
         "reward",
         "terminated",
@@ -142,6 +144,8 @@ class ReplayBuffer:
         self.newest_target_row[slot, env_id] = obs["target_history"][-1]
         self.newest_action_row[slot, env_id] = obs["action_history"][-1]
         self.newest_mask[slot, env_id] = obs["history_mask"][-1]
+        if "depth_history" in obs:
+            self.newest_profile_row[slot, env_id] = obs["depth_history"][-1]
         self.has_transition[slot, env_id] = False
         self.terminated[slot, env_id] = False
         self.truncated[slot, env_id] = False
@@ -256,6 +260,7 @@ class ReplayBuffer:
             "target_history": self._flat["newest_target_row"][rows] * inside[..., None],
             "action_history": self._flat["newest_action_row"][rows] * inside[..., None],
             "history_mask": self._flat["newest_mask"][rows] * inside,
+            "depth_history": self._flat["newest_profile_row"][rows] * inside[..., None],
         }
 
     def _frames(self, flat: np.ndarray, augment: bool) -> np.ndarray:
@@ -380,6 +385,8 @@ class ReplayBuffer:
                 shift_px=meta["shift_px"],
             )
             for name in cls._ARRAYS:
+                if name not in data.files:  # a buffer from before the depth memory: its profiles stay zero
+                    continue
                 stored = data[name]
                 getattr(buffer, name)[: len(stored)] = stored
             for name in cls._STATE:

@@ -8,6 +8,11 @@ formula softmax(QK^T / sqrt(d)) V; its outputs are mean-pooled over the valid st
 paper's 128 features. There is no feed-forward block after the attention: the paper describes none, and
 on 2 CPU cores it cost a third of the SAN's time for a 5-number token.
 
+With `depth_bins` (ours, the `depth_memory` variant) each token also carries that step's depth profile
+(`obs["depth_history"]`, the horizon line of the depth frame in 16 sectors, `sim.observation.depth_profile`):
+what the camera saw, so the SAN can remember an obstacle that has left the view while the robot passes it.
+The paper's token has none; `depth_bins = 0` is its network exactly.
+
 Padding: `history_mask` is 0 for rows before the episode began. Their content is zeroed, they are masked
 as keys with a large finite negative score (so every valid query gives them a weight of exactly 0.0 in
 float32), and the pool skips them. At the first step of an episode every row is padding: the finite mask
@@ -51,6 +56,12 @@ class SanConfig:
     model_dim: int = 32
     heads: int = 2
     out_features: int = SAN_OUT_FEATURES
+    depth_bins: int = 0
+    """Depth-profile sectors per token (0: the paper's 5-number token; `PROFILE_BINS` with a depth memory)."""
+
+    @property
+    def token_features(self) -> int:
+        return TOKEN_FEATURES + self.depth_bins
 
 
 def sinusoidal_positions(length: int, dim: int) -> torch.Tensor:
@@ -72,17 +83,20 @@ class SelfAttentionNetwork(nn.Module):
             raise ValueError("model_dim must be a multiple of heads")
         self.config = config
         dim = config.model_dim
-        # Token = [u, v, visible, v m/s, w rad/s]; the actions are scaled to [-1, 1] by one multiply-add.
+        # Token = [u, v, visible, v m/s, w rad/s, profile...]; the actions are scaled to [-1, 1] by one
+        # multiply-add, the profile (already in [0, 1]) is left as it is.
         v_span = V_MAX_MPS - V_MIN_MPS
+        bins = config.depth_bins
         self.register_buffer(
-            "token_scale", torch.tensor([1.0, 1.0, 1.0, 2.0 / v_span, 1.0 / W_MAX_RADPS]), persistent=False
+            "token_scale", torch.tensor([1.0, 1.0, 1.0, 2.0 / v_span, 1.0 / W_MAX_RADPS] + [1.0] * bins),
+            persistent=False,
         )
         self.register_buffer(
             "token_offset",
-            torch.tensor([0.0, 0.0, 0.0, -1.0 - 2.0 * V_MIN_MPS / v_span, 0.0]),
+            torch.tensor([0.0, 0.0, 0.0, -1.0 - 2.0 * V_MIN_MPS / v_span, 0.0] + [0.0] * bins),
             persistent=False,
         )
-        self.embed = nn.Linear(TOKEN_FEATURES, dim)
+        self.embed = nn.Linear(config.token_features, dim)
         self.register_buffer("positions", sinusoidal_positions(config.history_len, dim), persistent=False)
         self.norm_attention = nn.LayerNorm(dim)
         self.qkv = nn.Linear(dim, 3 * dim)
@@ -97,14 +111,21 @@ class SelfAttentionNetwork(nn.Module):
         action_history: torch.Tensor,
         history_mask: torch.Tensor,
         return_attention: bool = False,
+        depth_history: torch.Tensor | None = None,
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-        """(B, T, 3) target rows, (B, T, 2) raw actions, (B, T) mask -> (B, 128) [, (B, heads, T, T)]."""
+        """(B, T, 3) target rows, (B, T, 2) raw actions, (B, T) mask [, (B, T, depth_bins) profiles]
+        -> (B, 128) [, (B, heads, T, T)]."""
         batch, length, _ = target_history.shape
         heads = self.config.heads
         dim = self.config.model_dim
         head_dim = dim // heads
         valid = (history_mask > 0.5).to(target_history.dtype)
-        tokens = torch.cat((target_history, action_history), dim=-1)
+        if self.config.depth_bins:
+            if depth_history is None:
+                raise ValueError("this SAN has a depth memory: the observation needs 'depth_history'")
+            tokens = torch.cat((target_history, action_history, depth_history), dim=-1)
+        else:
+            tokens = torch.cat((target_history, action_history), dim=-1)
         # Zero the padded rows' content, so whatever the env pads with never leaks in as a value.
         tokens = torch.addcmul(self.token_offset, tokens, self.token_scale) * valid[..., None]
         x = self.embed(tokens) + self.positions[:length]

@@ -188,7 +188,7 @@ class OnnxAgentRunner(AgentRunner):
 
         import onnxruntime as ort
 
-        from policy.export import ATTENTION_NAME, OUTPUT_NAME, actor_onnx
+        from policy.export import ATTENTION_NAME, OUTPUT_NAME, actor_onnx, input_names
 
         super().__init__(path, threads)
         graph = io.BytesIO()
@@ -198,14 +198,14 @@ class OnnxAgentRunner(AgentRunner):
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         self.session = ort.InferenceSession(graph.getvalue(), options, providers=["CPUExecutionProvider"])
         self._outputs = [out.name for out in self.session.get_outputs()]
+        self._inputs = input_names(self.agent)
         assert self._outputs[0] == OUTPUT_NAME and self._outputs[1:] in ([], [ATTENTION_NAME])
         self.name = f"{self.name} (onnxruntime)"
 
     def act(self, obs: Observation) -> tuple[np.ndarray, np.ndarray | None]:
-        from policy.networks import OBS_KEYS
         from policy.td3 import ACTION_HIGH, ACTION_LOW
 
-        feed = {key: np.asarray(obs[key], np.float32)[None] for key in OBS_KEYS}
+        feed = {key: np.asarray(obs[key], np.float32)[None] for key in self._inputs}
         results = self.session.run(self._outputs, feed)
         action = np.clip(results[0][0], ACTION_LOW, ACTION_HIGH)
         return action, results[1][0] if len(results) > 1 else None

@@ -34,7 +34,7 @@ from policy.networks import ActionScaler, Actor, Encoder, NetworkConfig, TwinCri
 from policy.replay_buffer import ReplayBuffer
 from policy.san import attention_to_history
 from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
-from sim.observation import ObservationSpec
+from sim.observation import PROFILE_BINS, ObservationSpec
 
 ACTION_LOW = np.array([V_MIN_MPS, -W_MAX_RADPS], np.float32)
 ACTION_HIGH = np.array([V_MAX_MPS, W_MAX_RADPS], np.float32)
@@ -284,6 +284,7 @@ def synthetic_buffer(steps: int = 2000, seed: int = 0, network: NetworkConfig | 
             "target_history": rng.uniform(-1.0, 1.0, (length, 3)).astype(np.float32),
             "action_history": rng.uniform(-1.0, 1.0, (length, 2)).astype(np.float32),
             "history_mask": mask,
+            "depth_history": rng.uniform(0.0, 1.0, (length, PROFILE_BINS)).astype(np.float32),
         }
 
     obs = observation(0)

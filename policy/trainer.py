@@ -29,7 +29,9 @@ import torch
 from policy.checkpoint import atomic_torch_save, build_agent, save_policy, versions
 from policy.networks import NetworkConfig
 from policy.replay_buffer import ReplayBuffer
+from policy.san import SanConfig
 from safety.rules import DEFAULT_LIMITS, EpisodeLimits
+from sim.observation import PROFILE_BINS
 
 ALGOS = ("san-td3", "td3", "dqn-san")
 
@@ -67,6 +69,8 @@ class TrainConfig:
     save_buffer: bool = True
     num_threads: int = 2
     cnn: str = "default"
+    depth_memory: bool = False
+    """san-td3 / dqn-san: the SAN's tokens also carry each step's depth profile (`policy.san`, ours)."""
     init_from: str | None = None
     """A san-td3/td3 policy file (e.g. a distilled student) whose encoder and actor start the training; it
     also acts from the first step (no random-action warm-up)."""
@@ -91,6 +95,8 @@ class TrainConfig:
         self.extra_scenarios = tuple(self.extra_scenarios)  # TOML gives a list
         if self.algo not in ALGOS:
             raise ValueError(f"algo {self.algo!r}: expected one of {', '.join(ALGOS)}")
+        if self.depth_memory and self.algo == "td3":
+            raise ValueError("depth_memory lives in the SAN's tokens; algo 'td3' has no SAN")
         if self.algo == "dqn-san" and (self.critic_warmup_updates or self.freeze_encoder):
             raise ValueError("critic_warmup_updates and freeze_encoder are TD3 options; dqn-san has no actor")
         if self.anchor_weight and (self.algo == "dqn-san" or not self.init_from):
@@ -114,7 +120,8 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
 
 
 def make_agent(config: TrainConfig, spec):
-    network = NetworkConfig.from_spec(spec, use_san=config.algo != "td3", cnn=config.cnn)
+    san = SanConfig(history_len=spec.history_len, depth_bins=PROFILE_BINS if config.depth_memory else 0)
+    network = NetworkConfig.from_spec(spec, use_san=config.algo != "td3", cnn=config.cnn, san=san)
     base = {"network": dataclasses.asdict(network), "gamma": config.gamma, "n_step": config.n_step, "seed": config.seed}
     return build_agent(config.algo, base)
 

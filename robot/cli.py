@@ -349,6 +349,9 @@ def distill(
     full_teacher_for_crossing: Annotated[bool, typer.Option(help="With --fov-aware-teacher: full information where obstacles cross the path.")] = False,
     init_from: Annotated[Path | None, typer.Option(help="Start the student from this san-td3 checkpoint.")] = None,
     beta: Annotated[str | None, typer.Option(help="Teacher share per round, comma-separated (default 1,.5,.3,.2,.1).")] = None,
+    depth_memory: Annotated[bool, typer.Option(help="The student's SAN also reads each step's depth profile (grown from --init-from).")] = False,
+    lr: Annotated[float, typer.Option(help="Adam learning rate of the student.")] = 3e-4,
+    eval_episodes: Annotated[int, typer.Option(help="dynamic12 episodes that judge each round (best_policy.pt).")] = 30,
 ) -> None:
     """Distil the privileged teacher into the depth student (DAgger): the fast variant of the shipped policy."""
     from policy.distill import DistillConfig, Distiller
@@ -357,7 +360,8 @@ def distill(
     cfg = DistillConfig(rounds=rounds, steps_per_round=steps_per_round, updates_per_round=updates_per_round,
                         hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
                         full_teacher_for_crossing=full_teacher_for_crossing,
-                        init_from=str(init_from) if init_from else None, **extra)
+                        init_from=str(init_from) if init_from else None, depth_memory=depth_memory, lr=lr,
+                        eval_episodes=eval_episodes, **extra)
     console.print(Distiller(cfg, run_dir).run())
 
 

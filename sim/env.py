@@ -41,10 +41,12 @@ from sim.observation import (
     HIST_U,
     HIST_V,
     HIST_VISIBLE,
+    PROFILE_BINS,
     TARGET_FEATURES,
     TARGET_HISTORY_FEATURES,
     ObservationSpec,
     action_space,
+    depth_profile,
     observation_space,
 )
 from sim.reward import RewardConfig, RewardInputs, reward_terms
@@ -134,6 +136,7 @@ class CrowdNavEnv(gym.Env):
         self._target_history = np.zeros((n, TARGET_HISTORY_FEATURES), np.float32)
         self._action_history = np.zeros((n, 2), np.float32)
         self._mask = np.zeros(n, np.float32)
+        self._depth_history = np.zeros((n, PROFILE_BINS), np.float32)
         self._motion: ObstacleMotion | None = None
         self._stats = EpisodeStats()
         self._outcome: Outcome | None = None
@@ -158,6 +161,7 @@ class CrowdNavEnv(gym.Env):
         self._target_history[:] = 0.0
         self._action_history[:] = 0.0
         self._mask[:] = 0.0
+        self._depth_history[:] = 0.0
         self._outcome = None
         self._pending = None
         gaps = self.world.gaps()
@@ -165,7 +169,7 @@ class CrowdNavEnv(gym.Env):
         self._stats = EpisodeStats(optimal_path_m=max(gaps.target - self.limits.success_gap_m, 0.0))
         self._stats.min_clearance_m = min(gaps.obstacle, gaps.wall)
         detection, depth, _ = self._sense()
-        self._push_history(detection, np.zeros(2, np.float32))
+        self._push_history(detection, np.zeros(2, np.float32), depth)
         self._last_detection = detection
         return self._observation(depth, detection), self._info(detection)
 
@@ -205,7 +209,7 @@ class CrowdNavEnv(gym.Env):
         self._pending = None
         act, previous, gaps, outcome = pending.action, pending.previous_gaps, self._gaps, pending.outcome
         detection, depth, label = self._sense()
-        self._push_history(detection, act)
+        self._push_history(detection, act, depth)
         clearance = min(gaps.obstacle, gaps.wall)
         terms = reward_terms(
             RewardInputs(
@@ -270,13 +274,14 @@ class CrowdNavEnv(gym.Env):
         solid = ((label == LABEL_OBSTACLE) | (label == LABEL_WALL)) & (depth > 0)
         return depth[solid]
 
-    def _push_history(self, detection: EmulatedDetection, action: np.ndarray) -> None:
-        for buf in (self._target_history, self._action_history, self._mask):
+    def _push_history(self, detection: EmulatedDetection, action: np.ndarray, depth: np.ndarray) -> None:
+        for buf in (self._target_history, self._action_history, self._mask, self._depth_history):
             buf[:-1] = buf[1:]
         row = self._target_history[-1]
         row[HIST_U], row[HIST_V], row[HIST_VISIBLE] = detection.u, detection.v, float(detection.detected)
         self._action_history[-1] = action
         self._mask[-1] = 1.0
+        self._depth_history[-1] = depth_profile(depth)
 
     def _observation(self, depth: np.ndarray, detection: EmulatedDetection) -> dict[str, np.ndarray]:
         target = np.zeros(TARGET_FEATURES, np.float32)
@@ -297,6 +302,7 @@ class CrowdNavEnv(gym.Env):
             "target_history": self._target_history.copy(),
             "action_history": self._action_history.copy(),
             "history_mask": self._mask.copy(),
+            "depth_history": self._depth_history.copy(),
         }
 
     def _integrate_odometry(self) -> None:

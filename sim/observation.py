@@ -23,6 +23,12 @@ TARGET_FEATURES = 7
 # Layout of one row of obs["target_history"]: image-plane centre in [-1, 1] and visibility.
 HIST_U, HIST_V, HIST_VISIBLE = range(3)
 TARGET_HISTORY_FEATURES = 3
+# One row of obs["depth_history"]: the depth frame's horizon line (`depth_profile`), ours.
+PROFILE_BINS = 16
+PROFILE_MAX_M = 3.0
+"""Profiles are cut at 3 m: nearer is what a passing obstacle is, and the floor stays beyond it even with the
+camera pitched 1 degree down (at 0 degrees it first shows in the band at 5.8 m)."""
+PROFILE_BAND_ROWS = 4
 
 
 @dataclass(frozen=True)
@@ -44,6 +50,8 @@ def observation_space(spec: ObservationSpec) -> gym.spaces.Dict:
     - target_history: the last `history_len` rows of [u, v, visible], oldest first.
     - action_history: the last `history_len` actions [v m/s, w rad/s], oldest first.
     - history_mask: 1 for history rows that happened in this episode, 0 for padding at its start.
+    - depth_history: the last `history_len` depth profiles (`depth_profile`), oldest first; only networks
+      built with a depth memory read it.
     """
     n = spec.history_len
     return gym.spaces.Dict(
@@ -65,8 +73,28 @@ def observation_space(spec: ObservationSpec) -> gym.spaces.Dict:
                 dtype=np.float32,
             ),
             "history_mask": gym.spaces.Box(0.0, 1.0, (n,), np.float32),
+            "depth_history": gym.spaces.Box(0.0, 1.0, (n, PROFILE_BINS), np.float32),
         }
     )
+
+
+def depth_profile(depth: np.ndarray) -> np.ndarray:
+    """The policy's depth image -> (PROFILE_BINS,) nearest return along the horizon, in [0, 1] of 3 m.
+
+    A laser-scan line (as depthimage_to_laserscan makes one): the nearest valid reading in the
+    `PROFILE_BAND_ROWS` rows around the optical axis, per column, min-pooled to `PROFILE_BINS` sectors; 1.0
+    where nothing is nearer than `PROFILE_MAX_M`. The camera looks level from 0.20 m, so every obstacle of the
+    scenarios (0.24 m cylinders, walls, pedestrians) crosses those rows and the floor does not. Kept over 20
+    steps it is the SAN's memory of what the camera saw: an obstacle beside the robot has left the view,
+    and a student without it collides with what a planner with 1.5 s of memory avoids (0.79 against 0.93
+    on dynamic12 for the FOV-limited teacher).
+    """
+    height, width = depth.shape
+    top = height // 2 - PROFILE_BAND_ROWS // 2
+    band = np.asarray(depth[top : top + PROFILE_BAND_ROWS], np.float32)
+    nearest = np.where(band > 0.0, band, np.float32(PROFILE_MAX_M)).min(axis=0)
+    sectors = nearest[: width - width % PROFILE_BINS].reshape(PROFILE_BINS, -1).min(axis=1)
+    return np.minimum(sectors, np.float32(PROFILE_MAX_M)) / np.float32(PROFILE_MAX_M)
 
 
 def action_space() -> gym.spaces.Box:

@@ -72,3 +72,36 @@ def test_eval_cli_refuses_a_bad_policy_cleanly(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "robot.cli", "eval", "--policy", str(bad), "--episodes", "1"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "not a sanav checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_student_grown_a_depth_memory_acts_as_before_and_exports(tmp_path):
+    from policy.distill import grow_depth_memory
+    from sim.env import CrowdNavEnv
+
+    torch.set_num_threads(1)
+    agent = make_agent(TrainConfig(algo="san-td3", seed=4), ObservationSpec())
+    env = CrowdNavEnv(scenario="dynamic8")
+    grown = grow_depth_memory(agent, env.spec_obs)
+    assert grown.encoder.san.config.depth_bins == 16
+    obs, _ = env.reset(seed=2)
+    for _ in range(25):
+        action = agent.act(obs)
+        np.testing.assert_allclose(grown.act(obs), action, atol=1e-6)
+        obs, *_ = env.step(action)
+    env.close()
+    path = tmp_path / "grown.pt"
+    save_policy(path, "san-td3", grown)
+    _algo, loaded = load_agent(path, expect_network=grown.encoder.config)
+    np.testing.assert_array_equal(loaded.act(obs), grown.act(obs))
+    out = export_onnx(path, tmp_path / "grown.onnx")
+    assert compare_with_torch(path, out) < 1e-4
+
+
+def test_a_checkpoint_from_before_the_depth_memory_still_fits(policy_file, tmp_path):
+    path, agent = policy_file
+    data = torch.load(path, weights_only=False)
+    del data["config"]["network"]["san"]["depth_bins"]  # as every checkpoint written before it
+    old = tmp_path / "old.pt"
+    torch.save(data, old)
+    _algo, loaded = load_agent(old, expect_network=agent.encoder.config)
+    assert loaded.encoder.san.config.depth_bins == 0

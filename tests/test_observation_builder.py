@@ -14,9 +14,9 @@ from policy.observation_builder import ObservationBuilder, TargetReading, clip_a
 from policy.scripted import ScriptedController
 from sim.d435 import D435Config
 from sim.env import CrowdNavEnv
-from sim.observation import HISTORY_LEN, ObservationSpec
+from sim.observation import HISTORY_LEN, PROFILE_BINS, PROFILE_MAX_M, ObservationSpec, depth_profile
 
-HISTORY_KEYS = ("target", "target_history", "action_history", "history_mask")
+HISTORY_KEYS = ("target", "target_history", "action_history", "history_mask", "depth_history")
 
 
 def reading_of(env: CrowdNavEnv) -> TargetReading:
@@ -117,3 +117,29 @@ def test_policy_depth_bands_pads_and_validates() -> None:
     assert policy_depth(frame, ObservationSpec(depth_height=24, depth_width=40)).shape == (24, 40)
     with pytest.raises(ValueError):
         policy_depth(np.zeros((4, 4, 3)))
+
+
+def test_depth_profile_sees_obstacles_on_the_horizon_and_never_the_floor() -> None:
+    depth = np.zeros((48, 80), np.float32)
+    depth[40:] = 0.5  # the floor in front of the robot, far below the band
+    depth[22:26, 30:35] = 1.2  # an obstacle across the horizon in columns 30-34 -> sectors 6
+    profile = depth_profile(depth)
+    assert profile.shape == (PROFILE_BINS,) and profile.dtype == np.float32
+    assert profile[6] == pytest.approx(1.2 / PROFILE_MAX_M)
+    assert np.all(np.delete(profile, 6) == 1.0), "holes and the floor read as nothing near"
+    depth[23, 79] = 9.0  # beyond the cut: nothing near
+    assert depth_profile(depth)[15] == 1.0
+
+
+def test_depth_history_rolls_with_the_other_histories() -> None:
+    builder = ObservationBuilder()
+    near = np.zeros((48, 80), np.float32)
+    near[22:26, :] = 0.6
+    for step in range(HISTORY_LEN + 3):
+        obs = builder.observe(near if step == 0 else np.zeros((48, 80), np.float32), TargetReading.missing())
+        if step == 0:
+            assert np.all(obs["depth_history"][:-1] == 0.0) and np.all(obs["depth_history"][-1] == pytest.approx(0.2))
+        builder.record_action(np.zeros(2))
+    assert np.all(obs["depth_history"] == 1.0), "the near profile rolled out after 20 steps"
+    builder.reset()
+    assert np.all(builder.observation(near, TargetReading.missing())["depth_history"] == 0.0)

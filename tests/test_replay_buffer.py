@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from policy.replay_buffer import ReplayBuffer, dequantise_depth, quantise_depth
-from sim.observation import ObservationSpec
+from sim.observation import PROFILE_BINS, ObservationSpec, depth_profile
 
 SPEC = ObservationSpec()
 H = SPEC.history_len
@@ -32,6 +32,7 @@ class FakeEnvStream:
         self.step_index = 0
         self.target_rows: list[np.ndarray] = []
         self.action_rows: list[np.ndarray] = []
+        self.profile_rows: list[np.ndarray] = []
         self.last_action = np.zeros(2, np.float32)
         return self._observe()
 
@@ -59,12 +60,16 @@ class FakeEnvStream:
             np.float32
         )
         depth[self.rng.random(depth.shape) < 0.1] = 0.0
+        self.profile_rows.append(depth_profile(depth))
+        depth_history = np.zeros((H, PROFILE_BINS), np.float32)
+        depth_history[H - n :] = self.profile_rows[-n:]
         return {
             "depth": depth,
             "target": target,
             "target_history": target_history,
             "action_history": action_history,
             "history_mask": mask,
+            "depth_history": depth_history,
         }
 
 
@@ -124,6 +129,7 @@ def assert_obs_matches(batch_obs: dict[str, np.ndarray], i: int, expected: dict[
     np.testing.assert_array_equal(batch_obs["target_history"][i], expected["target_history"])
     np.testing.assert_array_equal(batch_obs["action_history"][i], expected["action_history"])
     np.testing.assert_array_equal(batch_obs["history_mask"][i], expected["history_mask"])
+    np.testing.assert_array_equal(batch_obs["depth_history"][i], expected["depth_history"])
     np.testing.assert_array_equal(batch_obs["depth"][i], quantise_depth(expected["depth"], SPEC.depth_max_m))
 
 

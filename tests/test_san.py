@@ -120,3 +120,17 @@ def test_history_order_matters() -> None:
     base = san(target_history, action_history, mask)
     flipped = san(target_history.flip(1), action_history.flip(1), mask)
     assert (base - flipped).abs().max() > 1e-4
+
+
+def test_depth_memory_tokens_read_the_profiles() -> None:
+    san = SelfAttentionNetwork(SanConfig(depth_bins=16)).eval()
+    target_history, action_history, mask = _inputs(4)
+    profiles = torch.rand(4, T, 16, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        a = san(target_history, action_history, mask, depth_history=profiles)
+        b = san(target_history, action_history, mask, depth_history=profiles.flip(-1))
+    assert a.shape == (4, SAN_OUT_FEATURES)
+    assert not torch.allclose(a[:6], b[:6]), "another profile, other features"
+    with pytest.raises(ValueError, match="depth_history"):
+        san(target_history, action_history, mask)
+    assert SelfAttentionNetwork(SanConfig()).embed.in_features == 5, "the paper's token is unchanged"

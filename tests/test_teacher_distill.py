@@ -61,6 +61,7 @@ def test_fov_aware_teacher_remembers_a_seen_obstacle_for_memory_s() -> None:
 
 @pytest.mark.parametrize("fov_aware", [False, True])
 def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_aware: bool) -> None:
+    # The FOV-aware case also grows the student a depth memory on resuming, as `--depth-memory` does.
     config = DistillConfig(scenarios=("static4",), rounds=1, steps_per_round=80, updates_per_round=3,
                            batch_size=16, capacity=1000, eval_episodes=1, eval_scenario="static4",
                            num_threads=1, fov_aware_teacher=fov_aware)
@@ -70,9 +71,16 @@ def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_awar
         assert (tmp_path / "a" / name).is_file()
     algo, first = load_agent(tmp_path / "a" / "policy.pt")
     assert algo == "san-td3"
-    resumed = Distiller(dataclasses.replace(config, init_from=str(tmp_path / "a" / "policy.pt")), tmp_path / "b")
+    resumed = Distiller(dataclasses.replace(config, init_from=str(tmp_path / "a" / "policy.pt"),
+                                            depth_memory=fov_aware), tmp_path / "b")
     for a, b in zip(first.actor.parameters(), resumed.agent.actor.parameters(), strict=True):
         assert torch.equal(a, b)
+    assert resumed.agent.encoder.san.config.depth_bins == (16 if fov_aware else 0)
+    if fov_aware:
+        resumed.collect(40, beta=0.0)
+        obs, _label = resumed.data.sample(np.random.default_rng(0), 8)
+        assert obs["depth_history"].shape == (8, 20, 16) and 0.0 < obs["depth_history"].max() <= 1.0
+        assert resumed.train(2) > 0.0
 
 
 def test_fov_aware_teacher_can_keep_full_information_where_obstacles_cross() -> None:

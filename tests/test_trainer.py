@@ -106,6 +106,18 @@ def test_ablations_train_and_evaluate(tmp_path, algo):
     assert len(results) == 2 and all(r.outcome for r in results)
 
 
+def test_td3_trains_a_depth_memory_san_from_the_buffer_and_resumes(tmp_path):
+    trainer = Trainer(_config(depth_memory=True), tmp_path)
+    result = trainer.run(progress=False)
+    assert result["updates"] > 0 and trainer.agent.encoder.san.config.depth_bins == 16
+    batch = trainer.buffer.sample(8)
+    assert batch["obs"]["depth_history"].shape == (8, 20, 16) and batch["obs"]["depth_history"].max() > 0.0
+    resumed = Trainer(_config(depth_memory=True, total_steps=300), tmp_path, resume=True)
+    assert resumed.agent.encoder.san.config.depth_bins == 16
+    with pytest.raises(ValueError, match="no SAN"):
+        _config(algo="td3", depth_memory=True)
+
+
 def test_hours_budget_stops_cleanly(tmp_path):
     result = Trainer(_config(total_steps=10**9, hours=5 / 3600), tmp_path).run(progress=False)
     assert result["stopped_by"] == "hours"
