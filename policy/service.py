@@ -11,7 +11,10 @@ Data flow per control step (10 Hz, `robot.platform.CONTROL_PERIOD_S`, the period
    frame stamp -> command p50 136-148 ms on the fixed tick (62-94 ms of it waiting, by the phase), 41-46 ms
    frame-triggered (6 ms waiting; most of the rest is the world's render and transport, ~30 ms);
 2. detect the target in the colour frame (`policy.detection`), read its depth from the depth frame aligned
-   to colour (`target_depth_from_box`, the box mapped into the depth frame's pixels);
+   to colour (`target_depth_from_box`, the box mapped into the depth frame's pixels). A colour frame that
+   will start a step is detected in as soon as it is in, while its depth frame is still on the way (the sim
+   camera sends colour before it runs the depth model), so the detector is off the frame's critical path;
+   `early_detect` on the debug topic says when it was;
 3. build the observation as the simulator does (`policy.observation_builder`): depth pooled to the
    policy's 48 x 80, the target row, the SAN's 20-step histories;
 4. act, and publish `cmd/policy` (the proposal: only the safety supervisor's `cmd/safe` reaches the base),
@@ -95,7 +98,6 @@ class PolicyServiceOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     decision here) or 'torch' (`TD3Agent.act`, as `sanav eval` runs it)."""
     latency_window: int = 1000
     """Ticks over which debug reports latency percentiles."""
-
     def __post_init__(self) -> None:
         if self.rate_hz is not None and not self.rate_hz > 0.0:
             raise ValueError("[nodes.policy] rate_hz must be > 0")
@@ -302,6 +304,17 @@ def target_reading(
     return reading, depth
 
 
+@dataclass(frozen=True)
+class ColourDetection:
+    """The detector's result for one colour frame, made before its depth frame is in (`PolicyCore.detect`)."""
+
+    key: tuple[int, int]
+    """(seq, stamp_ns) of the colour frame it belongs to."""
+    detections: list[Detection]
+    target: Detection | None
+    detect_ms: float
+
+
 @dataclass
 class TickOutput:
     """What one control tick decided, for the node to publish."""
@@ -331,15 +344,29 @@ class PolicyCore:
         self.builder.reset()
         self.runner.reset()
 
-    def tick(self, colour: Image, depth: Image) -> TickOutput:
-        """Raises `FrameError` for frames it cannot use (the histories are then left untouched)."""
+    def detect(self, colour: Image) -> ColourDetection:
+        """The target in one colour frame; raises `FrameError` for a frame it cannot read.
+
+        The node calls it as soon as a colour frame is in, so the detector runs while the camera (in the sim:
+        the world's depth model) is still making the depth frame; `tick` then uses it."""
+        started = self._clock()
+        detections = self.detector.detect(colour_pixels(colour))
+        target = select_target(detections, self.target_classes, self.min_score)
+        return ColourDetection((colour.seq, colour.stamp_ns), detections, target, (self._clock() - started) * 1e3)
+
+    def tick(self, colour: Image, depth: Image, early: ColourDetection | None = None) -> TickOutput:
+        """Raises `FrameError` for frames it cannot use (the histories are then left untouched).
+
+        `early`: `detect`'s result for this colour frame, if it ran already (one for another frame is ignored);
+        its time is reported as `detect_ms`, and `early_detect` says so."""
         clock = self._clock
-        started = clock()
-        rgb = colour_pixels(colour)
         depth_m = depth_metres(depth)
-        detections = self.detector.detect(rgb)
-        detection = select_target(detections, self.target_classes, self.min_score)
-        detected = clock()
+        if early is None or early.key != (colour.seq, colour.stamp_ns):
+            early, was_early = self.detect(colour), False
+        else:
+            was_early = True
+        detections, detection = early.detections, early.target
+        started = detected = clock()
         reading, target_depth = target_reading(detection, (colour.width, colour.height), depth_m)
         spec = self.runner.spec
         try:
@@ -359,10 +386,11 @@ class PolicyCore:
             target_depth_m=target_depth,
             n_detections=len(detections),
             timings_ms={
-                "detect_ms": (detected - started) * 1e3,
+                "detect_ms": early.detect_ms,
                 "observe_ms": (prepared - detected) * 1e3,
                 "act_ms": (acted - prepared) * 1e3,
-                "compute_ms": (acted - started) * 1e3,
+                "compute_ms": (acted - started) * 1e3 + (0.0 if was_early else early.detect_ms),
+                "early_detect": float(was_early),
             },
         )
 
@@ -412,6 +440,10 @@ class FrameBuffer:
             if abs(depth.stamp_ns - colour.stamp_ns) <= tolerance_ns:
                 return colour, colour_at, depth, depth_at
         return None
+
+    def newest_colour(self) -> Image | None:
+        with self._lock:
+            return self._colour[-1][0] if self._colour else None
 
     def newest_pair_arrival(self, tolerance_s: float) -> float | None:
         """When the newest complete pair became complete (the later arrival; monotonic), or None."""
@@ -497,6 +529,7 @@ class PolicyServiceNode(Node):
         self._target: TypedPublisher | None = None
         self._debug: TypedPublisher | None = None
         self._logged_errors: set[str] = set()
+        self._early: ColourDetection | None = None
 
     def setup(self, ctx: NodeContext) -> None:
         settings = self.settings
@@ -541,6 +574,7 @@ class PolicyServiceNode(Node):
         newest_at = self.frames.newest_pair_capture_s(self.settings.pair_tolerance_s)
         if self.settings.trigger == "frame":
             while not control_due(now_s, self._last_step_s, self._last_frame_at_s, newest_at, self.control_period_s):
+                self._detect_early(core)
                 # Wait for the next frame within this poll rather than until the next poll: the frame's
                 # wait for the policy drops from up to a poll period to the wake-up time.
                 budget = ctx.schedule.next_due_s - now_s - 0.001 if ctx.schedule is not None else 0.0
@@ -568,7 +602,7 @@ class PolicyServiceNode(Node):
             self.counts["reused_frames"] += 1
         self._last_colour_key = colour_key
         try:
-            out = core.tick(colour, depth)
+            out = core.tick(colour, depth, self._early)
         except FrameError as exc:
             self._skip("bad_frame", f"no command: {exc}")
             return
@@ -591,6 +625,21 @@ class PolicyServiceNode(Node):
         attention = () if out.attention is None else tuple(float(a) for a in out.attention)
         self._debug.put(PolicyDebug(frame_id="policy", values=values, attention=attention,
                                     text=f"{core.runner.name}: {'target' if out.detection else 'no target'}"))
+
+    def _detect_early(self, core: PolicyCore) -> None:
+        """Detect in a new colour frame that will start the next step, while its depth frame is on the way.
+
+        Only a frame due for a step (a period after the last step's) is worth it; one that fails here is left
+        to `tick`, which counts it."""
+        colour = self.frames.newest_colour()
+        if colour is None or colour.stamp_ns * 1e-9 - self._last_frame_at_s < EARLY_FRACTION * self.control_period_s:
+            return
+        if self._early is not None and self._early.key == (colour.seq, colour.stamp_ns):
+            return
+        try:
+            self._early = core.detect(colour)
+        except Exception:  # tick meets the same frame and reports it
+            self._early = None
 
     def _skip(self, reason: str, text: str, exc: Exception | None = None) -> None:
         self.counts[f"skipped_{reason}"] += 1

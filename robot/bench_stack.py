@@ -6,8 +6,9 @@ the base's place then reads, for the first `cmd/safe` carrying each frame's stam
 In the sim profile the frame's stamp is the world state it shows, so the world's render and depth model
 are part of the figure; on the robot the stamp is the camera's exposure time. Deadline share: the policy proposals published within one control period (0.1 s) of their frame. `stages_ms` splits the
 figure: camera (stamp to arrival at the policy), policy (arrival to proposal), safety (proposal to base); in
-the sim, world (stamp to the frame leaving the world node) and render (colour, depth model, serialising) say
-how much of the camera stage is the simulator's own.
+the sim, world (stamp to the frame leaving the world node; `colour_out`: its colour half, sent first) and
+render (colour, depth model, serialising) say how much of the camera stage is the simulator's own.
+`early_detect_share`: the steps whose detector ran on the colour frame before the depth frame was in.
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
     policy_ms: list[float] = []
 
     seen: set[int] = set()
-    stages: dict[str, list[float]] = {"world": [], "start": [], "render": [], "put": [], "camera": [], "policy": [],
-                                      "wait": [], "detect": [], "observe": [], "act": []}
+    stages: dict[str, list[float]] = {"world": [], "colour_out": [], "start": [], "render": [], "put": [], "camera": [],
+                                      "policy": [], "wait": [], "detect": [], "observe": [], "act": [], "early_detect": []}
     policy_recv: dict[int, int] = {}
 
     def on_safe(msg: VelocityCommand) -> None:
@@ -60,17 +61,21 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                 stages["camera"].append(values["transport_ms"])
                 stages["policy"].append(values["latency_ms"] - values["transport_ms"])
                 # The policy stage's parts: colour arrival to the tick (the depth frame, the tick's wake-up),
-                # then the core's three steps; what is left of it is publishing.
-                stages["wait"].append(values["frame_age_ms"] - values["transport_ms"])
+                # less the detector's time when it ran on the colour frame in that wait (`early_detect`), then the
+                # core's three steps; what is left of it is publishing.
+                early_ms = values["detect_ms"] if values.get("early_detect") else 0.0
+                stages["wait"].append(values["frame_age_ms"] - values["transport_ms"] - early_ms)
+                stages["early_detect"].append(values.get("early_detect", 0.0))
                 for part in ("detect", "observe", "act"):
                     stages[part].append(values[f"{part}_ms"])
 
     def on_world(msg) -> None:
         values = msg.values
         with lock:
-            for stage, key in (("world", "publish_lag_ms"), ("render", "render_ms"), ("put", "put_ms"),
-                               ("start", "start_lag_ms")):
-                stages[stage].append(values[key])
+            for stage, key in (("world", "publish_lag_ms"), ("colour_out", "colour_lag_ms"), ("render", "render_ms"),
+                               ("put", "put_ms"), ("start", "start_lag_ms")):
+                if key in values:
+                    stages[stage].append(values[key])
 
     stack = Stack(scenario, policy, camera=camera)
     try:
@@ -101,5 +106,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
             # render and depth model, then transport), arrival to the published proposal (wait, detector,
             # observation, actor), proposal to the safe command at the base (the safety hop); world and render
             # are the sim camera's share of the camera stage (debug/sim_world).
-            "stages_ms": {name: {"p50": pct(v, 50), "p99": pct(v, 99), "n": len(v)} for name, v in stages.items()},
+            "stages_ms": {name: {"p50": pct(v, 50), "p99": pct(v, 99), "n": len(v)} for name, v in stages.items()
+                          if name != "early_detect"},
+            "early_detect_share": float(np.mean(stages["early_detect"])) if stages["early_detect"] else None,
         }

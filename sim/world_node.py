@@ -38,7 +38,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
@@ -230,23 +230,37 @@ def range_message(reading_m: float | None, stamp_ns: int) -> Range:
                  min_range_m=ULTRASONIC_MIN_M, max_range_m=ULTRASONIC_MAX_M, fov_rad=ULTRASONIC_FOV_RAD)
 
 
-def camera_images(world: World, camera: D435Config, rng: np.random.Generator, stamp_ns: int,
-                  colour_backend: str = "prism", executor: Executor | None = None) -> tuple[Image, Image]:
-    """The fake camera's colour and aligned z16 depth of `world` as it stands, as the drivers publish them.
+def camera_stream(world: World, camera: D435Config, rng: np.random.Generator, stamp_ns: int,
+                  colour_backend: str = "prism", executor: Executor | None = None) -> Iterator[Image]:
+    """The fake camera's colour, then its aligned z16 depth, of `world` as it stands, as the drivers publish them.
 
-    With an `executor` (analytic colour only) the colour is painted on its thread while this one applies the
-    depth model: both are numpy passes that release the GIL, so a frame takes the longer of the two."""
+    A generator, so the caller can send the colour on before the depth model runs: the policy detects the
+    target in it meanwhile, on the other core. With an `executor` (analytic colour only) the colour is
+    instead painted on its thread while this one applies the depth model (both numpy passes that release the
+    GIL), and both come when both are done. The random stream is the same either way."""
     if colour_backend == "prism":
         frame = world.camera_geometry(camera)
-        painting = executor.submit(world.paint_colour, camera, frame) if executor is not None else None
-        depth = depth_to_z16(apply_depth_model(frame.depth, camera, rng))
-        rgb = painting.result() if painting is not None else world.paint_colour(camera, frame)
+        if executor is not None:
+            painting = executor.submit(world.paint_colour, camera, frame)
+            depth = depth_to_z16(apply_depth_model(frame.depth, camera, rng))
+            yield Image.from_array(painting.result(), "rgb8", stamp_ns=stamp_ns, frame_id=CAMERA_FRAME)
+        else:
+            rgb = world.paint_colour(camera, frame)
+            yield Image.from_array(rgb, "rgb8", stamp_ns=stamp_ns, frame_id=CAMERA_FRAME)
+            depth = depth_to_z16(apply_depth_model(frame.depth, camera, rng))
     else:
-        rgb = world.render_rgb(camera.width, camera.height)
+        yield Image.from_array(world.render_rgb(camera.width, camera.height), "rgb8", stamp_ns=stamp_ns,
+                               frame_id=CAMERA_FRAME)
         clean, _label, _visible = world.depth_frame(camera, "prism")
         depth = depth_to_z16(apply_depth_model(clean, camera, rng))
-    return (Image.from_array(rgb, "rgb8", stamp_ns=stamp_ns, frame_id=CAMERA_FRAME),
-            Image.from_array(depth, "z16", stamp_ns=stamp_ns, frame_id=CAMERA_FRAME))
+    yield Image.from_array(depth, "z16", stamp_ns=stamp_ns, frame_id=CAMERA_FRAME)
+
+
+def camera_images(world: World, camera: D435Config, rng: np.random.Generator, stamp_ns: int,
+                  colour_backend: str = "prism", executor: Executor | None = None) -> tuple[Image, Image]:
+    """(colour, depth) of `camera_stream`, for callers that want the frame whole."""
+    colour, depth = camera_stream(world, camera, rng, stamp_ns, colour_backend, executor)
+    return colour, depth
 
 
 def camera_info(camera: D435Config, stamp_ns: int = 0) -> CameraInfo:
@@ -391,11 +405,14 @@ class CameraWorker:
         else:
             world.reset(layout)
         stamp = snapshot.stamp_ns
-        colour, depth = camera_images(world, self.camera, self.rng, stamp, self.colour_backend, self._colour_pool)
-        rendered = time.monotonic()
-        self.color.put(colour)
-        self.depth.put(depth)
-        put_s = time.monotonic() - rendered
+        put_s = 0.0
+        sent_ns = []
+        images = camera_stream(world, self.camera, self.rng, stamp, self.colour_backend, self._colour_pool)
+        for image, publisher in zip(images, (self.color, self.depth), strict=True):
+            made = time.monotonic()
+            publisher.put(image)  # colour first: the policy's detector runs on it while the depth model does
+            put_s += time.monotonic() - made
+            sent_ns.append(time.time_ns())
         if started - self._last_info_s >= self.info_period_s:
             self.info.put(camera_info(self.camera, stamp))
             self._last_info_s = started
@@ -407,7 +424,7 @@ class CameraWorker:
             # the stack's frame-to-base latency that the sim adds and a real camera's driver would replace.
             self.debug.put(PolicyDebug(stamp_ns=stamp, frame_id="sim_world", values={
                 "render_ms": render_s * 1e3, "put_ms": put_s * 1e3, "start_lag_ms": (started_ns - stamp) / 1e6,
-                "publish_lag_ms": (time.time_ns() - stamp) / 1e6}))
+                "colour_lag_ms": (sent_ns[0] - stamp) / 1e6, "publish_lag_ms": (sent_ns[1] - stamp) / 1e6}))
 
 
 # --- the node ------------------------------------------------------------------------------------------------
@@ -463,6 +480,7 @@ class SimWorldNode(Node):
         self._autostart: Scenario | None = None
         self._tick_s = time.monotonic()
         self._slip_logged_s = -math.inf
+        self._deferred: list[tuple[TypedPublisher, Any]] | None = None
 
     # -- lifecycle -----------------------------------------------------------------------------------------
     def setup(self, ctx: NodeContext) -> None:
@@ -499,6 +517,10 @@ class SimWorldNode(Node):
         if self.env is None:
             return
         steps, dropped = self.pacer.due(now)
+        camera_due = now + self.pacer.tolerance_s >= self._next_camera_s and self._camera is not None
+        # On a camera tick odometry and truth wait until the frame is out: they are not the frame's business,
+        # and sent first they sit between its stamp and its render. The range goes first all the same.
+        self._deferred = [] if camera_due else None
         if self.running:
             if dropped:
                 self._epoch_ns += round(dropped * WORLD_PERIOD_S * 1e9)
@@ -513,14 +535,17 @@ class SimWorldNode(Node):
         elif steps:
             # The world holds still after an end; the base still reports a standing robot, truth still flows.
             self.odometry.stop()
-            self._odom.put(self.odometry.message(self._state_stamp_ns()))
+            self._put(self._odom, self.odometry.message(self._state_stamp_ns()))
             self._publish_truth()
         self._range.put(range_message(self.env.world.ultrasonic_range(self._sensor_rng), self._state_stamp_ns()))
-        if now + self.pacer.tolerance_s >= self._next_camera_s and self._camera is not None:
+        if camera_due:
             self._camera.offer(self._snapshot())
             self._next_camera_s += self._camera_period_s
             if self._next_camera_s <= now:
                 self._next_camera_s = now + self._camera_period_s
+            deferred, self._deferred = self._deferred, None
+            for publisher, message in deferred:
+                publisher.put(message)
         if self.running and self.env.step_pending:
             # The env's own sensing (its policy observation, which nothing here reads) after the frame, so it
             # is not between the frame's stamp and its render; it keeps the env's random stream that of `step`.
@@ -603,9 +628,10 @@ class SimWorldNode(Node):
         assert self.env is not None and self.episode is not None
         self.running, self.outcome = False, outcome
         key = self.episode
-        self._episodes.put(Episode(stamp_ns=self._state_stamp_ns(), frame_id=WORLD_FRAME, event="end",
-                                   episode=key.episode, seed=key.seed, scenario=key.scenario, outcome=outcome,
-                                   elapsed_s=self.env.world.time_s))
+        # Through the deferral: the end keeps its place after the odometry and truth of the step that ended.
+        self._put(self._episodes, Episode(
+            stamp_ns=self._state_stamp_ns(), frame_id=WORLD_FRAME, event="end", episode=key.episode, seed=key.seed,
+            scenario=key.scenario, outcome=outcome, elapsed_s=self.env.world.time_s))
         log.info("sim_world: episode %d ended: %s after %.1f s", key.episode, outcome, self.env.world.time_s)
 
     # -- the world -----------------------------------------------------------------------------------------
@@ -624,10 +650,16 @@ class SimWorldNode(Node):
             self.env.complete_step()  # two steps in one tick (the loop fell behind): the first completes here
         outcome = self.env.advance(np.array([v, w], np.float32))
         self.odometry.update(before, world.robot_pose, WORLD_PERIOD_S)
-        self._odom.put(self.odometry.message(self._state_stamp_ns()))
+        self._put(self._odom, self.odometry.message(self._state_stamp_ns()))
         if outcome is not None:
             self._end(outcome.value)
         self._publish_truth()
+
+    def _put(self, publisher: TypedPublisher, message: Any) -> None:
+        if self._deferred is None:
+            publisher.put(message)
+        else:
+            self._deferred.append((publisher, message))
 
     def _publish_truth(self) -> None:
         assert self.env is not None and self.episode is not None
@@ -635,7 +667,7 @@ class SimWorldNode(Node):
         gaps = world.gaps()
         x, y, yaw = (float(value) for value in world.robot_pose)
         v, _lateral, w = (float(value) for value in world.robot_twist)
-        self._truth.put(SimTruth(
+        self._put(self._truth, SimTruth(
             stamp_ns=self._state_stamp_ns(), frame_id=WORLD_FRAME, episode=self.episode.episode,
             elapsed_s=world.time_s, robot_pose=(x, y, yaw), robot_twist=(v, w),
             target_xy=(float(world.target_xy[0]), float(world.target_xy[1])),

@@ -115,6 +115,25 @@ def test_core_detects_the_cone_and_reads_its_depth(frames: Frames) -> None:
     assert core.builder.steps == 0, "an unusable frame leaves the histories alone"
 
 
+def test_a_detection_made_on_the_colour_frame_alone_is_the_ticks_own(frames: Frames) -> None:
+    colour, depth = frames.images(1)
+    plain = PolicyCore(ScriptedRunner(), ConeDetector()).tick(colour, depth)
+    core = PolicyCore(ScriptedRunner(), ConeDetector())
+    early = core.detect(colour)
+    assert early.key == (colour.seq, colour.stamp_ns) and early.target is not None
+    out = core.tick(colour, depth, early)
+    assert out.timings_ms["early_detect"] == 1.0 and out.timings_ms["detect_ms"] == early.detect_ms
+    np.testing.assert_array_equal(out.action, plain.action)
+    assert out.detection == plain.detection and out.target_depth_m == plain.target_depth_m
+    # One made for another frame is not used: the tick detects in its own.
+    other = PolicyCore(ScriptedRunner(), ConeDetector())
+    blank = Image.from_array(np.zeros_like(frames.rgb), "rgb8", stamp_ns=colour.stamp_ns + 1)
+    stale = other.tick(colour, depth, other.detect(blank))
+    assert stale.timings_ms["early_detect"] == 0.0 and stale.detection == plain.detection
+    with pytest.raises(FrameError):
+        core.detect(Image.from_array(frames.z16, "z16"))
+
+
 def test_target_reading_maps_boxes_between_stream_sizes() -> None:
     # A box in an 848x480 colour frame, same HFOV as the detector's 640x480 image.
     wide, detector = D435Config(width=848, height=480), D435Config(width=640, height=480)

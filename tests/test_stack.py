@@ -96,11 +96,13 @@ def test_commands_carry_the_frame_stamp_through_policy_and_safety():
     assert 0.0 < proposals["p50"] < 1000.0 and 0.0 < safe["p50"] < 1000.0
     assert 0.0 <= result["policy_deadline_met_share"] <= 1.0
     stages = result["stages_ms"]
-    assert set(stages) == {"world", "start", "render", "put", "camera", "policy", "wait", "detect", "observe", "act",
-                           "safety"}
+    assert set(stages) == {"world", "colour_out", "start", "render", "put", "camera", "policy", "wait", "detect",
+                           "observe", "act", "safety"}
     # Every stage was measured on this run. How the stages' medians compare with each other is a timing, and
     # timings are the benchmark's to report, not the suite's to assert (they differ on a loaded CI machine).
     for name, stage in stages.items():
         assert stage["n"] > 5, name
         assert 0.0 < stage["p50"] <= stage["p99"] < 1000.0, name
     assert result["camera"] == "212x120"
+    # The world sends colour before it makes the depth frame, and the policy detects in it meanwhile.
+    assert result["early_detect_share"] > 0.0
