@@ -106,7 +106,7 @@ class ObservationBuilder:
     def push(self, reading: TargetReading, action: np.ndarray, depth: np.ndarray | None = None) -> None:
         """Shift the histories and append one (reading, action applied before it, depth profile) row.
 
-        `depth` is the policy's depth image of this tick; without it the profile row says "nothing near"."""
+        `depth` is the policy's depth image of this tick; without it the profile row says "nothing near" (0)."""
         for buffer in (self._target_history, self._action_history, self._mask, self._depth_history):
             buffer[:-1] = buffer[1:]
         row = self._target_history[-1]
@@ -115,7 +115,7 @@ class ObservationBuilder:
         row[HIST_U], row[HIST_V], row[HIST_VISIBLE] = u, v, float(reading.visible)
         self._action_history[-1] = action
         self._mask[-1] = 1.0
-        self._depth_history[-1] = 1.0 if depth is None else depth_profile(depth)
+        self._depth_history[-1] = 0.0 if depth is None else depth_profile(depth)
         self.steps += 1
 
     def record_action(self, action: np.ndarray) -> np.ndarray:

@@ -79,22 +79,23 @@ def observation_space(spec: ObservationSpec) -> gym.spaces.Dict:
 
 
 def depth_profile(depth: np.ndarray) -> np.ndarray:
-    """The policy's depth image -> (PROFILE_BINS,) nearest return along the horizon, in [0, 1] of 3 m.
+    """The policy's depth image -> (PROFILE_BINS,) nearness along the horizon: 1 - range / 3 m, in [0, 1].
 
     A laser-scan line (as depthimage_to_laserscan makes one): the nearest valid reading in the
-    `PROFILE_BAND_ROWS` rows around the optical axis, per column, min-pooled to `PROFILE_BINS` sectors; 1.0
-    where nothing is nearer than `PROFILE_MAX_M`. The camera looks level from 0.20 m, so every obstacle of the
-    scenarios (0.24 m cylinders, walls, pedestrians) crosses those rows and the floor does not. Kept over 20
-    steps it is the SAN's memory of what the camera saw: an obstacle beside the robot has left the view,
-    and a student without it collides with what a planner with 1.5 s of memory avoids (0.79 against 0.93
-    on dynamic12 for the FOV-limited teacher).
+    `PROFILE_BAND_ROWS` rows around the optical axis, per column, min-pooled to `PROFILE_BINS` sectors, as
+    nearness, so open space is 0 and only what is near moves the network (a range, 1.0 almost everywhere,
+    entered the embedding as a bias and the student barely used it). The camera looks level from 0.20 m, so
+    every obstacle of the scenarios (0.24 m cylinders, walls, pedestrians) crosses those rows and the floor
+    does not. Kept over 20 steps it is the SAN's memory of what the camera saw: an obstacle beside the robot
+    has left the view, and a student without it collides with what a planner with 1.5 s of memory avoids
+    (0.79 against 0.93 on dynamic12 for the FOV-limited teacher).
     """
     height, width = depth.shape
     top = height // 2 - PROFILE_BAND_ROWS // 2
     band = np.asarray(depth[top : top + PROFILE_BAND_ROWS], np.float32)
     nearest = np.where(band > 0.0, band, np.float32(PROFILE_MAX_M)).min(axis=0)
     sectors = nearest[: width - width % PROFILE_BINS].reshape(PROFILE_BINS, -1).min(axis=1)
-    return np.minimum(sectors, np.float32(PROFILE_MAX_M)) / np.float32(PROFILE_MAX_M)
+    return np.float32(1.0) - np.minimum(sectors, np.float32(PROFILE_MAX_M)) / np.float32(PROFILE_MAX_M)
 
 
 def action_space() -> gym.spaces.Box:

@@ -125,10 +125,10 @@ def test_depth_profile_sees_obstacles_on_the_horizon_and_never_the_floor() -> No
     depth[22:26, 30:35] = 1.2  # an obstacle across the horizon in columns 30-34 -> sectors 6
     profile = depth_profile(depth)
     assert profile.shape == (PROFILE_BINS,) and profile.dtype == np.float32
-    assert profile[6] == pytest.approx(1.2 / PROFILE_MAX_M)
-    assert np.all(np.delete(profile, 6) == 1.0), "holes and the floor read as nothing near"
+    assert profile[6] == pytest.approx(1.0 - 1.2 / PROFILE_MAX_M)
+    assert np.all(np.delete(profile, 6) == 0.0), "holes and the floor read as nothing near"
     depth[23, 79] = 9.0  # beyond the cut: nothing near
-    assert depth_profile(depth)[15] == 1.0
+    assert depth_profile(depth)[15] == 0.0
 
 
 def test_depth_history_rolls_with_the_other_histories() -> None:
@@ -138,8 +138,8 @@ def test_depth_history_rolls_with_the_other_histories() -> None:
     for step in range(HISTORY_LEN + 3):
         obs = builder.observe(near if step == 0 else np.zeros((48, 80), np.float32), TargetReading.missing())
         if step == 0:
-            assert np.all(obs["depth_history"][:-1] == 0.0) and np.all(obs["depth_history"][-1] == pytest.approx(0.2))
+            assert np.all(obs["depth_history"][:-1] == 0.0) and np.all(obs["depth_history"][-1] == pytest.approx(0.8))
         builder.record_action(np.zeros(2))
-    assert np.all(obs["depth_history"] == 1.0), "the near profile rolled out after 20 steps"
+    assert np.all(obs["depth_history"] == 0.0), "the near profile rolled out after 20 steps"
     builder.reset()
     assert np.all(builder.observation(near, TargetReading.missing())["depth_history"] == 0.0)
