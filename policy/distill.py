@@ -61,6 +61,9 @@ class DistillConfig:
     depth_memory: bool = False
     """The student's SAN tokens carry each step's depth profile (`policy.san`); with `init_from` a student
     without one is grown into one that acts exactly as it did (`grow_depth_memory`)."""
+    profile_lr_scale: float = 10.0
+    """The depth memory's embedding learns this many times faster than the rest: grown at zero into a student
+    already fitted without it, at the common rate it stayed near zero (runs/memory_v1)."""
 
 
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -> PrivilegedTeacher:
@@ -84,8 +87,8 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -
 def grow_depth_memory(agent, spec):
     """A copy of a san-td3 `agent` whose SAN also reads depth profiles, acting exactly as `agent` does.
 
-    Every weight is copied; the token embedding gains `PROFILE_BINS` input columns set to zero, so the new
-    inputs start with no effect and distillation teaches them what to mean.
+    Every weight is copied; the SAN's profile embedding starts at zero, so the new inputs start with no
+    effect and distillation teaches them what to mean (`profile_lr_scale` times faster than the rest).
     """
     from policy.checkpoint import build_agent
 
@@ -96,8 +99,7 @@ def grow_depth_memory(agent, spec):
     config["network"] = network
     grown = build_agent("san-td3", config)
     encoder = {k: v.clone() for k, v in agent.encoder.state_dict().items()}
-    old = encoder["san.embed.weight"]
-    encoder["san.embed.weight"] = torch.cat((old, old.new_zeros(old.shape[0], PROFILE_BINS)), dim=1)
+    encoder["san.embed_profile.weight"] = torch.zeros_like(grown.encoder.san.embed_profile.weight)
     grown.encoder.load_state_dict(encoder)
     grown.encoder_target.load_state_dict(encoder)
     grown.actor.load_state_dict(agent.actor.state_dict())
@@ -173,7 +175,12 @@ class Distiller:
             train_config = TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn, depth_memory=config.depth_memory)
             self.agent = make_agent(train_config, first.spec_obs)
         self.scaler = ActionScaler()
-        self.optimizer = torch.optim.Adam([*self.agent.encoder.parameters(), *self.agent.actor.parameters()], lr=config.lr)
+        profile = self.agent.encoder.san.embed_profile if self.agent.encoder.san is not None else None
+        fresh = list(profile.parameters()) if profile is not None else []
+        rest = [p for p in [*self.agent.encoder.parameters(), *self.agent.actor.parameters()]
+                if all(p is not q for q in fresh)]
+        groups = [{"params": rest}] + ([{"params": fresh, "lr": config.lr * config.profile_lr_scale}] if fresh else [])
+        self.optimizer = torch.optim.Adam(groups, lr=config.lr)
         self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m)
         self.best = -1.0
 

@@ -59,10 +59,6 @@ class SanConfig:
     depth_bins: int = 0
     """Depth-profile sectors per token (0: the paper's 5-number token; `PROFILE_BINS` with a depth memory)."""
 
-    @property
-    def token_features(self) -> int:
-        return TOKEN_FEATURES + self.depth_bins
-
 
 def sinusoidal_positions(length: int, dim: int) -> torch.Tensor:
     """The transformer's fixed sine/cosine position code, (length, dim)."""
@@ -83,20 +79,21 @@ class SelfAttentionNetwork(nn.Module):
             raise ValueError("model_dim must be a multiple of heads")
         self.config = config
         dim = config.model_dim
-        # Token = [u, v, visible, v m/s, w rad/s, profile...]; the actions are scaled to [-1, 1] by one
-        # multiply-add, the profile (already in [0, 1]) is left as it is.
+        # Token = [u, v, visible, v m/s, w rad/s]; the actions are scaled to [-1, 1] by one multiply-add.
         v_span = V_MAX_MPS - V_MIN_MPS
-        bins = config.depth_bins
         self.register_buffer(
-            "token_scale", torch.tensor([1.0, 1.0, 1.0, 2.0 / v_span, 1.0 / W_MAX_RADPS] + [1.0] * bins),
-            persistent=False,
+            "token_scale", torch.tensor([1.0, 1.0, 1.0, 2.0 / v_span, 1.0 / W_MAX_RADPS]), persistent=False
         )
         self.register_buffer(
             "token_offset",
-            torch.tensor([0.0, 0.0, 0.0, -1.0 - 2.0 * V_MIN_MPS / v_span, 0.0] + [0.0] * bins),
+            torch.tensor([0.0, 0.0, 0.0, -1.0 - 2.0 * V_MIN_MPS / v_span, 0.0]),
             persistent=False,
         )
-        self.embed = nn.Linear(config.token_features, dim)
+        self.embed = nn.Linear(TOKEN_FEATURES, dim)
+        # The depth memory's own embedding (no bias: open space, profile 0, adds nothing), added to the
+        # token's; a module of its own so a student grown from one without it can start it at zero and
+        # train it faster than the rest (`policy.distill.grow_depth_memory`).
+        self.embed_profile = nn.Linear(config.depth_bins, dim, bias=False) if config.depth_bins else None
         self.register_buffer("positions", sinusoidal_positions(config.history_len, dim), persistent=False)
         self.norm_attention = nn.LayerNorm(dim)
         self.qkv = nn.Linear(dim, 3 * dim)
@@ -120,15 +117,14 @@ class SelfAttentionNetwork(nn.Module):
         dim = self.config.model_dim
         head_dim = dim // heads
         valid = (history_mask > 0.5).to(target_history.dtype)
-        if self.config.depth_bins:
-            if depth_history is None:
-                raise ValueError("this SAN has a depth memory: the observation needs 'depth_history'")
-            tokens = torch.cat((target_history, action_history, depth_history), dim=-1)
-        else:
-            tokens = torch.cat((target_history, action_history), dim=-1)
+        tokens = torch.cat((target_history, action_history), dim=-1)
         # Zero the padded rows' content, so whatever the env pads with never leaks in as a value.
         tokens = torch.addcmul(self.token_offset, tokens, self.token_scale) * valid[..., None]
         x = self.embed(tokens) + self.positions[:length]
+        if self.embed_profile is not None:
+            if depth_history is None:
+                raise ValueError("this SAN has a depth memory: the observation needs 'depth_history'")
+            x = x + self.embed_profile(depth_history * valid[..., None])
 
         qkv = self.qkv(self.norm_attention(x)).view(batch, length, 3, heads, head_dim)
         q, k, v = qkv.permute(2, 0, 3, 1, 4).reshape(3, batch * heads, length, head_dim).unbind(0)

@@ -133,4 +133,4 @@ def test_depth_memory_tokens_read_the_profiles() -> None:
     assert not torch.allclose(a[:6], b[:6]), "another profile, other features"
     with pytest.raises(ValueError, match="depth_history"):
         san(target_history, action_history, mask)
-    assert SelfAttentionNetwork(SanConfig()).embed.in_features == 5, "the paper's token is unchanged"
+    assert SelfAttentionNetwork(SanConfig()).embed_profile is None, "the paper's network is unchanged"

@@ -77,6 +77,9 @@ def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_awar
         assert torch.equal(a, b)
     assert resumed.agent.encoder.san.config.depth_bins == (16 if fov_aware else 0)
     if fov_aware:
+        fast = resumed.optimizer.param_groups[1]
+        assert fast["params"] == [resumed.agent.encoder.san.embed_profile.weight]
+        assert fast["lr"] == pytest.approx(config.lr * config.profile_lr_scale)
         resumed.collect(40, beta=0.0)
         obs, _label = resumed.data.sample(np.random.default_rng(0), 8)
         assert obs["depth_history"].shape == (8, 20, 16) and 0.0 < obs["depth_history"].max() <= 1.0
