@@ -98,6 +98,7 @@ class PolicyServiceOptions(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     decision here) or 'torch' (`TD3Agent.act`, as `sanav eval` runs it)."""
     latency_window: int = 1000
     """Ticks over which debug reports latency percentiles."""
+
     def __post_init__(self) -> None:
         if self.rate_hz is not None and not self.rate_hz > 0.0:
             raise ValueError("[nodes.policy] rate_hz must be > 0")

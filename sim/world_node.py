@@ -656,6 +656,7 @@ class SimWorldNode(Node):
         self._publish_truth()
 
     def _put(self, publisher: TypedPublisher, message: Any) -> None:
+        """Publish now, or after the camera frame on a camera tick (in the order the messages were made)."""
         if self._deferred is None:
             publisher.put(message)
         else:
