@@ -63,7 +63,7 @@ class DistillConfig:
     without one is grown into one that acts exactly as it did (`grow_depth_memory`)."""
     profile_lr_scale: float = 10.0
     """The depth memory's embedding learns this many times faster than the rest: grown at zero into a student
-    already fitted without it, at the common rate it stayed near zero (runs/memory_v1)."""
+    already fitted without it, at the common rate its weights stayed near zero."""
 
 
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -> PrivilegedTeacher:

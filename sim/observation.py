@@ -87,8 +87,8 @@ def depth_profile(depth: np.ndarray) -> np.ndarray:
     entered the embedding as a bias and the student barely used it). The camera looks level from 0.20 m, so
     every obstacle of the scenarios (0.24 m cylinders, walls, pedestrians) crosses those rows and the floor
     does not. Kept over 20 steps it is the SAN's memory of what the camera saw: an obstacle beside the robot
-    has left the view, and a student without it collides with what a planner with 1.5 s of memory avoids
-    (0.79 against 0.93 on dynamic12 for the FOV-limited teacher).
+    has left the view, and a student without it collides with what the FOV-limited teacher, which remembers
+    what it saw for 1.5 s, avoids.
     """
     height, width = depth.shape
     top = height // 2 - PROFILE_BAND_ROWS // 2
