@@ -62,8 +62,8 @@ class DistillConfig:
     """The student's SAN tokens carry each step's depth profile (`policy.san`); with `init_from` a student
     without one is grown into one that acts exactly as it did (`grow_depth_memory`)."""
     profile_lr_scale: float = 10.0
-    """The depth memory's embedding learns this many times faster than the rest: grown at zero into a student
-    already fitted without it, at the common rate its weights stayed near zero."""
+    """A grown student's depth-memory embedding learns this many times faster than the rest: grown at zero into
+    a student already fitted without it, at the common rate its weights stayed near zero."""
 
 
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -> PrivilegedTeacher:
@@ -84,7 +84,7 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
 
-def grow_depth_memory(agent, spec):
+def grow_depth_memory(agent):
     """A copy of a san-td3 `agent` whose SAN also reads depth profiles, acting exactly as `agent` does.
 
     Every weight is copied; the SAN's profile embedding starts at zero, so the new inputs start with no
@@ -165,18 +165,21 @@ class Distiller:
         self.teachers = {name: teacher_for(env, config.fov_aware_teacher, config.full_teacher_for_crossing)
                          for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
+        grown = False
         if config.init_from:
             from policy.checkpoint import load_agent
 
             _algo, self.agent = load_agent(config.init_from)
             if config.depth_memory and self.agent.encoder.san.config.depth_bins == 0:
-                self.agent = grow_depth_memory(self.agent, first.spec_obs)
+                self.agent = grow_depth_memory(self.agent)
+                grown = True
         else:
             train_config = TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn, depth_memory=config.depth_memory)
             self.agent = make_agent(train_config, first.spec_obs)
         self.scaler = ActionScaler()
-        profile = self.agent.encoder.san.embed_profile if self.agent.encoder.san is not None else None
-        fresh = list(profile.parameters()) if profile is not None else []
+        # Only a grown student's profile embedding learns faster: one trained with it from the start does not
+        # lag behind the rest.
+        fresh = list(self.agent.encoder.san.embed_profile.parameters()) if grown else []
         rest = [p for p in [*self.agent.encoder.parameters(), *self.agent.actor.parameters()]
                 if all(p is not q for q in fresh)]
         groups = [{"params": rest}] + ([{"params": fresh, "lr": config.lr * config.profile_lr_scale}] if fresh else [])

@@ -81,7 +81,7 @@ def test_a_student_grown_a_depth_memory_acts_as_before_and_exports(tmp_path):
     torch.set_num_threads(1)
     agent = make_agent(TrainConfig(algo="san-td3", seed=4), ObservationSpec())
     env = CrowdNavEnv(scenario="dynamic8")
-    grown = grow_depth_memory(agent, env.spec_obs)
+    grown = grow_depth_memory(agent)
     assert grown.encoder.san.config.depth_bins == 16
     obs, _ = env.reset(seed=2)
     for _ in range(25):
