@@ -114,6 +114,8 @@ class Dataset:
     capacity: int
     depth_hw: tuple[int, int]
     depth_max_m: float
+    profiles: bool = False
+    """Keep the depth histories too (a student with a depth memory): 320 bytes a sample, else not stored."""
     size: int = 0
     cursor: int = 0
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
@@ -127,16 +129,18 @@ class Dataset:
             "target_history": np.zeros((n, 20, 3), np.float32),
             "action_history": np.zeros((n, 20, 2), np.float32),
             "history_mask": np.zeros((n, 20), np.float32),
-            "depth_history": np.zeros((n, 20, PROFILE_BINS), np.uint8),
             "label": np.zeros((n, 2), np.float32),
         }
+        if self.profiles:
+            self.arrays["depth_history"] = np.zeros((n, 20, PROFILE_BINS), np.uint8)
 
     def add(self, obs: dict[str, np.ndarray], label: np.ndarray) -> None:
         i = self.cursor
         self.arrays["depth"][i] = quantise_depth(obs["depth"], self.depth_max_m)
         for key in ("target", "target_history", "action_history", "history_mask"):
             self.arrays[key][i] = obs[key]
-        self.arrays["depth_history"][i] = np.rint(obs["depth_history"] * 255.0)  # 1/255 of 3 m: 12 mm
+        if self.profiles:
+            self.arrays["depth_history"][i] = np.rint(obs["depth_history"] * 255.0)  # 1/255 of 3 m: 12 mm
         self.arrays["label"][i] = label
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
@@ -145,7 +149,8 @@ class Dataset:
         idx = rng.integers(0, self.size, batch)
         obs = {k: self.arrays[k][idx] for k in ("target", "target_history", "action_history", "history_mask")}
         obs["depth"] = dequantise_depth(self.arrays["depth"][idx], self.depth_max_m)
-        obs["depth_history"] = self.arrays["depth_history"][idx].astype(np.float32) / 255.0
+        if self.profiles:
+            obs["depth_history"] = self.arrays["depth_history"][idx].astype(np.float32) / 255.0
         return obs, self.arrays["label"][idx]
 
 
@@ -181,10 +186,12 @@ class Distiller:
         # lag behind the rest.
         fresh = list(self.agent.encoder.san.embed_profile.parameters()) if grown else []
         rest = [p for p in [*self.agent.encoder.parameters(), *self.agent.actor.parameters()]
-                if all(p is not q for q in fresh)]
+                if not any(p is q for q in fresh)]
         groups = [{"params": rest}] + ([{"params": fresh, "lr": config.lr * config.profile_lr_scale}] if fresh else [])
         self.optimizer = torch.optim.Adam(groups, lr=config.lr)
-        self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m)
+        san = self.agent.encoder.san
+        self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m,
+                            profiles=san is not None and san.config.depth_bins > 0)
         self.best = -1.0
 
     def beta(self, round_index: int) -> float:

@@ -76,6 +76,7 @@ def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_awar
     for a, b in zip(first.actor.parameters(), resumed.agent.actor.parameters(), strict=True):
         assert torch.equal(a, b)
     assert resumed.agent.encoder.san.config.depth_bins == (16 if fov_aware else 0)
+    assert ("depth_history" in resumed.data.arrays) == fov_aware, "profiles are stored only for a depth memory"
     if fov_aware:
         fast = resumed.optimizer.param_groups[1]
         assert fast["params"] == [resumed.agent.encoder.san.embed_profile.weight]
