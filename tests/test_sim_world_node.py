@@ -298,16 +298,14 @@ def test_streams_arrive_at_their_rates_with_valid_shapes(world: World) -> None:
         assert 0.0 <= latency_ms < 500.0, latency_ms
     # Each frame's timing on debug/sim_world carries the frame's stamp: the render is part of its age as it
     # leaves the world (a step may run up to the pacer's 5 ms tolerance early). Colour is sent before the
-    # depth model runs: it leaves first and arrives here first.
+    # depth model runs, so it leaves first. (Which arrives first here is not the world's to promise: the two
+    # topics' callbacks run on zenoh's threads, and a larger colour frame can finish decoding later.)
     timing = {message.stamp_ns: message.values for message in rec.since("debug/sim_world", start)}
     matched = [(frame, timing[frame.stamp_ns]) for frame in colour if frame.stamp_ns in timing]
     assert len(matched) >= 0.8 * len(colour), (len(matched), len(colour))
-    depth_arrival = {frame.stamp_ns: frame.recv_ns for frame in depth}
-    for frame, values in matched:
+    for _frame, values in matched:
         assert 0.0 < values["put_ms"] < values["render_ms"] <= values["publish_lag_ms"] + 5.0 + 1e-3, values
         assert values["colour_lag_ms"] < values["publish_lag_ms"], values
-        if frame.stamp_ns in depth_arrival:
-            assert frame.recv_ns <= depth_arrival[frame.stamp_ns], "colour first"
 
     front = [r for r in ranges if isinstance(r, Range)]
     assert not any(r.no_echo for r in front)
