@@ -61,6 +61,9 @@ class DistillConfig:
     depth_memory: bool = False
     """The student's SAN tokens carry each step's depth profile (`policy.san`); with `init_from` a student
     without one is grown into one that acts exactly as it did (`grow_depth_memory`)."""
+    ego_sectors: int = 0
+    """Directions of the egocentric memory (`policy.ego_memory`; implies the depth memory); with `init_from`
+    a student without it is grown into one with it."""
     profile_lr_scale: float = 10.0
     """A grown student's depth-memory embedding learns this many times faster than the rest: grown at zero into
     a student already fitted without it, at the common rate its weights stayed near zero."""
@@ -84,27 +87,35 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
 
-def grow_depth_memory(agent):
+def grow_depth_memory(agent, ego_sectors: int = 0):
     """A copy of a san-td3 `agent` whose SAN also reads depth profiles, acting exactly as `agent` does.
 
     Every weight is copied; the SAN's profile embedding starts at zero, so the new inputs start with no
-    effect and distillation teaches them what to mean (`profile_lr_scale` times faster than the rest).
+    effect and distillation teaches them what to mean (`profile_lr_scale` times faster than the rest). With
+    `ego_sectors` the SAN also gets the egocentric memory's branch (`policy.ego_memory`), its output layer at
+    zero for the same reason. A student that has the profiles already gets only what it lacks.
     """
     from policy.checkpoint import build_agent
 
     state = agent.state_dict()
     config = dict(state["config"])
     network = dict(config["network"])
-    network["san"] = {**network["san"], "depth_bins": PROFILE_BINS}
+    network["san"] = {**network["san"], "depth_bins": PROFILE_BINS, "ego_sectors": ego_sectors}
     config["network"] = network
     grown = build_agent("san-td3", config)
     encoder = {k: v.clone() for k, v in agent.encoder.state_dict().items()}
-    encoder["san.embed_profile.weight"] = torch.zeros_like(grown.encoder.san.embed_profile.weight)
+    for name, value in grown.encoder.state_dict().items():
+        if name not in encoder:  # the new parts: keep their fresh init, except the layers that feed the rest
+            encoder[name] = torch.zeros_like(value) if name in GROWN_AT_ZERO else value.clone()
     grown.encoder.load_state_dict(encoder)
     grown.encoder_target.load_state_dict(encoder)
     grown.actor.load_state_dict(agent.actor.state_dict())
     grown.actor_target.load_state_dict(agent.actor.state_dict())
     return grown
+
+
+GROWN_AT_ZERO = ("san.embed_profile.weight", "san.ego_out.weight")
+"""The grown layers whose output reaches the rest of the network: at zero the grown student acts as before."""
 
 
 @dataclass
@@ -170,21 +181,25 @@ class Distiller:
         self.teachers = {name: teacher_for(env, config.fov_aware_teacher, config.full_teacher_for_crossing)
                          for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
-        grown = False
+        grown: set[str] = set()
         if config.init_from:
             from policy.checkpoint import load_agent
 
             _algo, self.agent = load_agent(config.init_from)
-            if config.depth_memory and self.agent.encoder.san.config.depth_bins == 0:
-                self.agent = grow_depth_memory(self.agent)
-                grown = True
+            san_config = self.agent.encoder.san.config
+            if (config.depth_memory and san_config.depth_bins == 0) or config.ego_sectors > san_config.ego_sectors:
+                before = {name for name, _ in self.agent.encoder.named_parameters()}
+                self.agent = grow_depth_memory(self.agent, max(config.ego_sectors, san_config.ego_sectors))
+                grown = {name for name, _ in self.agent.encoder.named_parameters()} - before
         else:
-            train_config = TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn, depth_memory=config.depth_memory)
+            train_config = TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn,
+                                       depth_memory=config.depth_memory or config.ego_sectors > 0,
+                                       ego_sectors=config.ego_sectors)
             self.agent = make_agent(train_config, first.spec_obs)
         self.scaler = ActionScaler()
         # Only a grown student's profile embedding learns faster: one trained with it from the start does not
         # lag behind the rest.
-        fresh = list(self.agent.encoder.san.embed_profile.parameters()) if grown else []
+        fresh = [p for name, p in self.agent.encoder.named_parameters() if name in grown]
         rest = [p for p in [*self.agent.encoder.parameters(), *self.agent.actor.parameters()]
                 if not any(p is q for q in fresh)]
         groups = [{"params": rest}] + ([{"params": fresh, "lr": config.lr * config.profile_lr_scale}] if fresh else [])

@@ -11,6 +11,8 @@ on 2 CPU cores it cost a third of the SAN's time for a 5-number token.
 With `depth_bins` (ours, the `depth_memory` variant) each token also carries that step's depth profile
 (`obs["depth_history"]`, the horizon line of the depth frame in 16 sectors, `sim.observation.depth_profile`):
 what the camera saw, so the SAN can remember an obstacle that has left the view while the robot passes it.
+With `ego_sectors` as well, those profiles and the actions are turned into an egocentric map of the last
+1.5 s (`policy.ego_memory`, no weights) whose embedding is added to the SAN's output.
 The paper's token has none; `depth_bins = 0` is its network exactly.
 
 Padding: `history_mask` is 0 for rows before the episode began. Their content is zeroed, they are masked
@@ -32,6 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from policy.ego_memory import EGO_STEPS, egocentric_memory, sector_bearings
 from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
 from sim.observation import HISTORY_LEN, TARGET_HISTORY_FEATURES
 
@@ -58,6 +61,17 @@ class SanConfig:
     out_features: int = SAN_OUT_FEATURES
     depth_bins: int = 0
     """Depth-profile sectors per token (0: the paper's 5-number token; `PROFILE_BINS` with a depth memory)."""
+    ego_sectors: int = 0
+    """Directions of the egocentric memory built from those profiles and the actions (`policy.ego_memory`);
+    0: none. Needs `depth_bins`."""
+    ego_steps: int = EGO_STEPS
+    ego_hidden: int = 64
+
+    def __post_init__(self) -> None:
+        if self.ego_sectors and not self.depth_bins:
+            raise ValueError("ego_sectors needs depth_bins: the egocentric memory is built from the depth profiles")
+        if not 0 < self.ego_steps <= self.history_len:
+            raise ValueError(f"ego_steps must be in 1..history_len ({self.history_len}), got {self.ego_steps}")
 
 
 def sinusoidal_positions(length: int, dim: int) -> torch.Tensor:
@@ -101,6 +115,13 @@ class SelfAttentionNetwork(nn.Module):
         self.norm_out = nn.LayerNorm(dim)
         self.out = nn.Linear(dim, config.out_features)
         self.out_features = config.out_features
+        # The egocentric memory's branch, added to the output (no bias: an empty map adds nothing), so a student
+        # grown from one without it starts with `ego_out` at zero and acts as it did.
+        self.ego_embed = (nn.Sequential(nn.Linear(config.ego_sectors, config.ego_hidden), nn.ReLU())
+                          if config.ego_sectors else None)
+        self.ego_out = nn.Linear(config.ego_hidden, config.out_features, bias=False) if config.ego_sectors else None
+        if config.ego_sectors:
+            self.register_buffer("ego_tan_bearing", sector_bearings(config.depth_bins), persistent=False)
 
     def forward(
         self,
@@ -137,6 +158,10 @@ class SelfAttentionNetwork(nn.Module):
         pool = valid / valid.sum(dim=1, keepdim=True).clamp_min(1.0)
         pooled = torch.bmm(pool[:, None, :], x).squeeze(1)
         features = self.out(self.norm_out(pooled))
+        if self.ego_embed is not None:
+            ego = egocentric_memory(depth_history, action_history, valid, self.config.ego_sectors,
+                                    self.config.ego_steps, self.ego_tan_bearing)
+            features = features + self.ego_out(self.ego_embed(ego))
         if return_attention:
             return features, weights.view(batch, heads, length, length)
         return features

@@ -9,6 +9,8 @@ figure: camera (stamp to arrival at the policy), policy (arrival to proposal), s
 the sim, world (stamp to the frame leaving the world node; `colour_out`: its colour half, sent first) and
 render (colour, depth model, serialising) say how much of the camera stage is the simulator's own.
 `early_detect_share`: the steps whose detector ran on the colour frame before the depth frame was in.
+`realtime_priority`: each process's SCHED_FIFO priority as the kernel reports it (0: ordinary; the profile's
+`[realtime]` table, `robot.realtime`); `realtime=False` runs them all at ordinary priority, for comparison.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from robot.stack import ROBOT, Stack
 
 
 def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int = 0, policy: str | None = None,
-                        camera: str | None = None) -> dict:
+                        camera: str | None = None, realtime: bool = True) -> dict:
     """p50/p99 of frame -> cmd/policy and frame -> cmd/safe (ms), and the share of on-time proposals."""
     lock = threading.Lock()
     safe_ms: list[float] = []
@@ -77,7 +79,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                 if key in values:
                     stages[stage].append(values[key])
 
-    stack = Stack(scenario, policy, camera=camera)
+    stack = Stack(scenario, policy, camera=camera, realtime=realtime)
     try:
         stack.start()
         subs = [subscribe(stack.session, topics.CMD_SAFE, ROBOT, on_safe),
@@ -85,6 +87,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                 subscribe(stack.session, topics.DEBUG_POLICY, ROBOT, on_debug),
                 subscribe(stack.session, topics.DEBUG_SIM_WORLD, ROBOT, on_world)]
         records = stack.run_episodes(episodes, seed)
+        priorities = stack.realtime_priorities()  # now that every node has set itself up
         for sub in subs:
             sub.undeclare()
     finally:
@@ -98,6 +101,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
         return {
             "scenario": scenario,
             "camera": camera or "profile",
+            "realtime_priority": priorities,
             "episodes": len(records),
             "frame_to_safe_ms": {"p50": pct(safe_ms, 50), "p99": pct(safe_ms, 99), "n": len(safe_ms)},
             "frame_to_policy_ms": {"p50": pct(policy_ms, 50), "p99": pct(policy_ms, 99), "n": len(policy_ms)},

@@ -350,17 +350,20 @@ def distill(
     init_from: Annotated[Path | None, typer.Option(help="Start the student from this san-td3 checkpoint.")] = None,
     beta: Annotated[str | None, typer.Option(help="Teacher share per round, comma-separated (default 1,.5,.3,.2,.1).")] = None,
     depth_memory: Annotated[bool, typer.Option(help="The student's SAN also reads each step's depth profile (grown from --init-from).")] = False,
+    ego_memory: Annotated[bool, typer.Option(help="The student's SAN also reads an egocentric map of the last 1.5 s built from the profiles and its actions (implies --depth-memory).")] = False,
     lr: Annotated[float, typer.Option(help="Adam learning rate of the student.")] = 3e-4,
     eval_episodes: Annotated[int, typer.Option(help="dynamic12 episodes that judge each round (best_policy.pt).")] = 30,
 ) -> None:
     """Distil the privileged teacher into the depth student (DAgger): the fast variant of the shipped policy."""
     from policy.distill import DistillConfig, Distiller
+    from policy.ego_memory import EGO_SECTORS
 
     extra = {"beta_schedule": tuple(float(b) for b in beta.split(","))} if beta else {}
     cfg = DistillConfig(rounds=rounds, steps_per_round=steps_per_round, updates_per_round=updates_per_round,
                         hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
                         full_teacher_for_crossing=full_teacher_for_crossing,
-                        init_from=str(init_from) if init_from else None, depth_memory=depth_memory, lr=lr,
+                        init_from=str(init_from) if init_from else None, depth_memory=depth_memory or ego_memory,
+                        ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr,
                         eval_episodes=eval_episodes, **extra)
     console.print(Distiller(cfg, run_dir).run())
 
@@ -529,6 +532,7 @@ def bench_stack_cmd(
     policy: Annotated[str, typer.Option(help="'shipped', 'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
     json_path: Annotated[Path | None, typer.Option("--json")] = None,
     camera: Annotated[str | None, typer.Option(help="Sim camera WxH instead of the profile's (e.g. 640x480).")] = None,
+    realtime: Annotated[bool, typer.Option(help="The profile's SCHED_FIFO priorities ([realtime]); --no-realtime: all ordinary.")] = True,
 ) -> None:
     """Camera frame timestamp -> safe command at the base through every process: p50/p99, deadline share."""
     from robot.bench_stack import bench_stack_latency
@@ -536,7 +540,7 @@ def bench_stack_cmd(
     _scenario_or_exit(scenario)
     if camera is not None:
         _frame_size_or_exit(camera)
-    result = bench_stack_latency(scenario, episodes, policy=_resolve_policy(policy), camera=camera)
+    result = bench_stack_latency(scenario, episodes, policy=_resolve_policy(policy), camera=camera, realtime=realtime)
     console.print(result)
     if json_path:
         json_path.write_text(json.dumps(result, indent=2))

@@ -13,7 +13,8 @@ A node is a `Node` subclass with `setup`, `step` and `teardown`; `run_node` give
 - a clean exit 0 on SIGTERM or Ctrl-C (a second signal exits at once).
 
 Profiles (`robot/profiles/{sim,real,hil}.toml`, or any TOML path) hold the router endpoint, the robot's
-name, rates and timeouts, and per-node options under `[nodes.<name>]`.
+name, rates and timeouts, per-node options under `[nodes.<name>]`, and the real-time priorities of the
+processes on the frame-to-wheel path under `[realtime]` (`robot.realtime`), taken before the session opens.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import msgspec
 import zenoh
 
 from robot.messages import Heartbeat
+from robot.realtime import PRIORITY_MAX, PRIORITY_MIN, apply_realtime
 from robot.session import (
     DEFAULT_ROUTER_ENDPOINT,
     TypedPublisher,
@@ -53,6 +55,7 @@ PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
 PROFILE_NAMES = ("sim", "real", "hil")
 
 Positive = Annotated[float, msgspec.Meta(gt=0.0)]
+RealtimePriority = Annotated[int, msgspec.Meta(ge=PRIORITY_MIN, le=PRIORITY_MAX)]
 
 
 # --- profiles ------------------------------------------------------------------------------------------------
@@ -102,6 +105,9 @@ class Profile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     rates: Rates = msgspec.field(default_factory=Rates)
     timeouts: Timeouts = msgspec.field(default_factory=Timeouts)
     nodes: dict[str, dict[str, Any]] = msgspec.field(default_factory=dict)
+    realtime: dict[str, RealtimePriority] = msgspec.field(default_factory=dict)
+    """SCHED_FIFO priority per process on the frame-to-wheel path, by node name (and `router` for the router
+    the bringup starts); the rest run at ordinary priority (`robot.realtime`)."""
 
     def __post_init__(self) -> None:
         check_name("robot", self.robot)
@@ -421,6 +427,8 @@ def run_node(
     stop = stop or threading.Event()
     heartbeat_every = max(1, round(rate / profile.rates.heartbeat_hz))
 
+    # Before the session opens: the threads zenoh starts inherit the scheduling policy.
+    apply_realtime(profile.realtime.get(name), name)
     with _SignalStop(stop):
         try:
             session = open_client(profile.zenoh.router, connect_timeout_s=profile.timeouts.connect_s)

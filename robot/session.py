@@ -34,6 +34,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from robot.messages import Decoder, Message, encode
+from robot.realtime import apply_realtime
 from robot.topics import Priority, Qos, Topic
 
 log = logging.getLogger("sanav.session")
@@ -354,11 +355,14 @@ def serve_router(listen: str = DEFAULT_ROUTER_ENDPOINT) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="sanav's zenoh router on loopback (no zenohd needed)")
     parser.add_argument("--listen", default=DEFAULT_ROUTER_ENDPOINT, help="tcp/127.0.0.1:PORT")
+    parser.add_argument("--realtime-priority", type=int, default=0,
+                        help="SCHED_FIFO priority (1-49; 0: ordinary), as a profile's [realtime] router entry")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         parse_endpoint(args.listen)
-    except EndpointError as exc:
+        apply_realtime(args.realtime_priority, "router")
+    except (EndpointError, ValueError) as exc:
         parser.error(str(exc))
     return serve_router(args.listen)
 

@@ -26,6 +26,8 @@ from typing import Any
 
 from robot import topics
 from robot.messages import Episode, SafetyState, SimTruth
+from robot.realtime import ENV_SWITCH, current_priority
+from robot.runtime import load_profile
 from robot.session import TypedPublisher, free_endpoint, open_client, subscribe, wait_for_port
 
 SUPERVISOR_OUTCOMES = {
@@ -90,8 +92,10 @@ class Stack:
     """Starts and stops the processes; `run_episodes` drives the episodes."""
 
     def __init__(self, scenario: str, policy: str | None, viewer: str = "none", record: Path | None = None,
-                 log_dir: Path | None = None, camera: str | None = None) -> None:
+                 log_dir: Path | None = None, camera: str | None = None, realtime: bool = True) -> None:
         self.scenario = scenario
+        self.realtime = realtime
+        """False: every process at ordinary priority, whatever the profile's [realtime] says (A/B benchmarks)."""
         self.camera = camera
         """WxH for the sim camera instead of the profile's (benchmarks of what resolution costs)."""
         self.policy = policy
@@ -110,6 +114,8 @@ class Stack:
         log_path = self.log_dir / f"{name}.log"
         log = log_path.open("wb")
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        if not self.realtime:
+            full_env[ENV_SWITCH] = "0"
         popen = subprocess.Popen(
             [sys.executable, *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=full_env, start_new_session=True,
@@ -120,7 +126,9 @@ class Stack:
         self._spawn(name, ["-m", "robot.cli", "node", name, "--profile", "sim", "--router", self.router], extra_env)
 
     def start(self) -> None:
-        self._spawn("router", ["-m", "robot.session", "--listen", self.router])
+        router_priority = load_profile("sim").realtime.get("router", 0)
+        self._spawn("router", ["-m", "robot.session", "--listen", self.router,
+                               "--realtime-priority", str(router_priority)])
         wait_for_port(self.router, timeout_s=15.0)
         # The supervisor, not the world's ground truth, decides success, as on the robot.
         env = {"SANAV_SIM_SCENARIO": self.scenario, "SANAV_SIM_SUPERVISOR_DECIDES_SUCCESS": "1"}
@@ -139,6 +147,10 @@ class Stack:
                 dash_env["SANAV_VIEWER"] = "web"
             self._node("dashboard", dash_env)
         self.session = open_client(self.router, connect_timeout_s=15.0)
+
+    def realtime_priorities(self) -> dict[str, int]:
+        """Each process's SCHED_FIFO priority as it runs (0: ordinary), from the kernel, not the profile."""
+        return {proc.name: current_priority(proc.popen.pid) for proc in self.processes}
 
     def check_alive(self) -> None:
         for proc in self.processes:

@@ -74,15 +74,16 @@ def test_eval_cli_refuses_a_bad_policy_cleanly(tmp_path):
     assert proc.returncode == 2 and "not a sanav checkpoint" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_a_student_grown_a_depth_memory_acts_as_before_and_exports(tmp_path):
+@pytest.mark.parametrize("ego_sectors", [0, 36])
+def test_a_student_grown_a_depth_memory_acts_as_before_and_exports(tmp_path, ego_sectors: int):
     from policy.distill import grow_depth_memory
     from sim.env import CrowdNavEnv
 
     torch.set_num_threads(1)
     agent = make_agent(TrainConfig(algo="san-td3", seed=4), ObservationSpec())
     env = CrowdNavEnv(scenario="dynamic8")
-    grown = grow_depth_memory(agent)
-    assert grown.encoder.san.config.depth_bins == 16
+    grown = grow_depth_memory(agent, ego_sectors)
+    assert grown.encoder.san.config.depth_bins == 16 and grown.encoder.san.config.ego_sectors == ego_sectors
     obs, _ = env.reset(seed=2)
     for _ in range(25):
         action = agent.act(obs)
@@ -95,6 +96,13 @@ def test_a_student_grown_a_depth_memory_acts_as_before_and_exports(tmp_path):
     np.testing.assert_array_equal(loaded.act(obs), grown.act(obs))
     out = export_onnx(path, tmp_path / "grown.onnx")
     assert compare_with_torch(path, out) < 1e-4
+    if ego_sectors:  # the grown branch starts silent; once trained, the exported actor must carry it too
+        with torch.no_grad():
+            grown.encoder.san.ego_out.weight.normal_(0.0, 0.5)
+        changed = tmp_path / "trained.pt"
+        save_policy(changed, "san-td3", grown)
+        assert not np.allclose(grown.act(obs), loaded.act(obs), atol=1e-3)
+        assert compare_with_torch(changed, export_onnx(changed, tmp_path / "trained.onnx")) < 1e-4
 
 
 def test_a_checkpoint_from_before_the_depth_memory_still_fits(policy_file, tmp_path):

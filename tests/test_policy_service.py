@@ -239,14 +239,15 @@ def test_policy_option_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> 
     assert PolicyServiceNode({"policy": "auto"}).settings.policy == "auto"
 
 
-@pytest.mark.parametrize("depth_memory", [False, True])
-def test_learned_policy_gives_attention(tmp_path: Path, frames: Frames, depth_memory: bool) -> None:
+@pytest.mark.parametrize(("depth_memory", "ego_sectors"), [(False, 0), (True, 0), (True, 36)])
+def test_learned_policy_gives_attention(tmp_path: Path, frames: Frames, depth_memory: bool, ego_sectors: int) -> None:
     from policy.checkpoint import save_policy
     from policy.trainer import TrainConfig, make_agent
     from sim.observation import ObservationSpec
 
     path = tmp_path / "random_san_td3.pt"
-    save_policy(path, "san-td3", make_agent(TrainConfig(depth_memory=depth_memory), ObservationSpec()))
+    save_policy(path, "san-td3", make_agent(TrainConfig(depth_memory=depth_memory, ego_sectors=ego_sectors),
+                                              ObservationSpec()))
     outputs = {}
     for inference in ("onnxruntime", "torch"):
         runner = load_runner(str(path), inference=inference)

@@ -125,6 +125,7 @@ def test_shipped_profiles_load() -> None:
         ('name = "x"\nrobot = "r"\n[zenoh]\nrouter = "tcp/10.0.0.2:7447"\n', "127.0.0.1"),
         ('name = "x"\nrobot = "a/b"\n', "robot name"),
         ('name = "x"\nrobot = "r"\n[timeouts]\ncamera_s = -1.0\n', "camera_s"),
+        ('name = "x"\nrobot = "r"\n[realtime]\npolicy = 80\n', "realtime"),
     ],
 )
 def test_bad_profiles_are_refused(tmp_path: Path, text: str, needle: str) -> None:

@@ -10,6 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from robot.realtime import may_take_realtime
+from robot.runtime import load_profile
+
 
 def _processes_using(endpoint: str) -> list[int]:
     found = []
@@ -106,3 +109,7 @@ def test_commands_carry_the_frame_stamp_through_policy_and_safety():
     assert result["camera"] == "212x120"
     # The world sends colour before it makes the depth frame, and the policy detects in it meanwhile.
     assert result["early_detect_share"] > 0.0
+    # The profile's real-time priorities, as the kernel reports them, where this user may take them.
+    wanted = {name: load_profile("sim").realtime.get(name, 0) for name in ("router", "sim_world", "policy", "safety")}
+    assert set(wanted.values()) != {0}
+    assert result["realtime_priority"] == (wanted if may_take_realtime() else dict.fromkeys(wanted, 0))

@@ -1,0 +1,90 @@
+"""An egocentric memory of what the camera saw lately, rebuilt each step from the SAN's own histories (ours).
+
+The student sees a 69 degree view; most of its collisions are with an obstacle that has just left it. The
+FOV-aware teacher remembers what it saw for 1.5 s and steers round it. This gives the student the same
+memory, from nothing but what the robot has: the depth profiles of the last steps (`obs["depth_history"]`,
+the horizon line of each depth frame) and its own actions (`obs["action_history"]`). Each profile sector is
+a point in the robot's frame of its time; dead reckoning over the actions taken since carries it into the
+present frame; the points are binned into `sectors` directions round the robot as nearness (1 - range / 3 m),
+the nearest per direction. A fixed computation, no weights: the network learns what to make of the map,
+not how to integrate motion, which a regression on the raw rows learned only slowly.
+
+All torch, batched, no scatter and no atan2, so it exports to ONNX with the actor.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S
+from sim.d435 import D435Config
+from sim.observation import PROFILE_MAX_M
+
+EGO_SECTORS = 36
+"""10 degree directions round the robot: a 0.05 m cylinder at 0.5 m spans about 11 degrees."""
+EGO_STEPS = 15
+"""1.5 s of frames, as long as the FOV-aware teacher remembers an obstacle."""
+
+
+def sector_bearings(profile_bins: int, image_width: int = 80, hfov_deg: float | None = None) -> torch.Tensor:
+    """Tangent of each profile sector's bearing (left positive), from its centre column in the pinhole image."""
+    hfov = math.radians(hfov_deg if hfov_deg is not None else D435Config().hfov_deg)
+    focal = (image_width / 2.0) / math.tan(hfov / 2.0)
+    columns = image_width // profile_bins
+    centre_px = torch.arange(profile_bins, dtype=torch.float32) * columns + columns / 2.0 - image_width / 2.0
+    return -centre_px / focal
+
+
+def egocentric_memory(
+    depth_history: torch.Tensor,
+    action_history: torch.Tensor,
+    valid: torch.Tensor,
+    sectors: int = EGO_SECTORS,
+    steps: int = EGO_STEPS,
+    tan_bearing: torch.Tensor | None = None,
+    period_s: float = CONTROL_PERIOD_S,
+) -> torch.Tensor:
+    """(B, T, P) nearness profiles, (B, T, 2) raw [v, w] actions, (B, T) 0/1 mask -> (B, sectors) nearness.
+
+    Row k's action is the one taken just before frame k (the env's and the policy service's order), so a
+    point of frame k reaches the present frame through the actions of rows k+1 .. T-1. Sector 0 looks straight
+    ahead; they go round anticlockwise. 0 where nothing was seen within 3 m in the last `steps` frames
+    (at most T).
+    """
+    batch, _length, bins = depth_history.shape
+    if tan_bearing is None:
+        tan_bearing = sector_bearings(bins)
+    tan_bearing = tan_bearing.to(depth_history.device, depth_history.dtype)
+    v = action_history[..., 0] * valid * period_s
+    turn = action_history[..., 1] * valid * period_s
+    # Pose of each frame in the first frame's coordinates: heading, then the midpoint-heading displacement.
+    dtheta = turn[:, 1:]
+    zero = torch.zeros_like(v[:, :1])
+    theta = torch.cat((zero, torch.cumsum(dtheta, dim=1)), dim=1)
+    heading_mid = theta[:, :-1] + dtheta / 2.0
+    pos_x = torch.cat((zero, torch.cumsum(v[:, 1:] * torch.cos(heading_mid), dim=1)), dim=1)
+    pos_y = torch.cat((zero, torch.cumsum(v[:, 1:] * torch.sin(heading_mid), dim=1)), dim=1)
+    # The frames that are remembered, and their points in the robot frame of their time.
+    near = depth_history[:, -steps:]
+    seen = (near > 0.0).to(near.dtype) * valid[:, -steps:, None]
+    z = PROFILE_MAX_M * (1.0 - near)
+    local_x = CAMERA_FORWARD_M + z
+    local_y = -z * tan_bearing
+    th = theta[:, -steps:, None]
+    world_x = pos_x[:, -steps:, None] + torch.cos(th) * local_x - torch.sin(th) * local_y
+    world_y = pos_y[:, -steps:, None] + torch.sin(th) * local_x + torch.cos(th) * local_y
+    # Into the present frame.
+    now = theta[:, -1:, None]
+    rel_x = world_x - pos_x[:, -1:, None]
+    rel_y = world_y - pos_y[:, -1:, None]
+    x = (torch.cos(now) * rel_x + torch.sin(now) * rel_y).reshape(batch, -1)
+    y = (-torch.sin(now) * rel_x + torch.cos(now) * rel_y).reshape(batch, -1)
+    distance = torch.sqrt(x * x + y * y).clamp_min(1e-6)
+    nearness = (1.0 - distance / PROFILE_MAX_M).clamp(0.0, 1.0) * seen.reshape(batch, -1)
+    # Each point into the sector whose direction it is closest to (largest cosine), the nearest per sector.
+    angles = torch.arange(sectors, dtype=x.dtype, device=x.device) * (2.0 * math.pi / sectors)
+    cosine = (x[..., None] * torch.cos(angles) + y[..., None] * torch.sin(angles)) / distance[..., None]
+    member = (cosine >= cosine.amax(dim=-1, keepdim=True)).to(x.dtype)
+    return (member * nearness[..., None]).amax(dim=1)

@@ -1,0 +1,104 @@
+"""The egocentric memory: profile points carried into the present frame by the robot's own actions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from policy.ego_memory import EGO_SECTORS, egocentric_memory, sector_bearings
+from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S
+from sim.observation import PROFILE_BINS, PROFILE_MAX_M
+
+T = 20
+CENTRE_LEFT = PROFILE_BINS // 2 - 1
+"""The sector just left of the optical axis."""
+
+
+def _histories(batch: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return torch.zeros(batch, T, PROFILE_BINS), torch.zeros(batch, T, 2), torch.ones(batch, T)
+
+
+def _nearness(range_m: float) -> float:
+    return 1.0 - range_m / PROFILE_MAX_M
+
+
+def _sector_and_range(ego: torch.Tensor) -> tuple[int, float]:
+    index = int(ego.argmax())
+    return index, PROFILE_MAX_M * (1.0 - float(ego[index]))
+
+
+def test_a_point_in_view_now_is_ahead_at_its_range() -> None:
+    profiles, actions, valid = _histories()
+    profiles[0, -1, CENTRE_LEFT] = _nearness(1.0)
+    ego = egocentric_memory(profiles, actions, valid)[0]
+    sector, range_m = _sector_and_range(ego)
+    lateral = float(sector_bearings(PROFILE_BINS)[CENTRE_LEFT])
+    assert sector == 0
+    assert range_m == pytest.approx(math.hypot(1.0 + CAMERA_FORWARD_M, lateral), abs=1e-4)
+    assert int((ego > 0).sum()) == 1, "one point, one sector"
+
+
+def test_a_point_seen_before_a_drive_and_a_turn_is_where_it_now_stands() -> None:
+    # Seen 1 m ahead, then 0.5 m forward, then a quarter turn left: it is now 0.55 m to the right.
+    profiles, actions, valid = _histories()
+    profiles[0, 9, CENTRE_LEFT] = _nearness(1.0)
+    actions[0, 10:15, 0] = 1.0
+    actions[0, 15:20, 1] = (math.pi / 2) / (5 * CONTROL_PERIOD_S)
+    sector, range_m = _sector_and_range(egocentric_memory(profiles, actions, valid)[0])
+    assert sector == 3 * EGO_SECTORS // 4, "to the right (270 degrees)"
+    assert range_m == pytest.approx(0.55, abs=0.01)
+
+
+def test_the_action_of_a_points_own_row_does_not_move_it() -> None:
+    # Row k's action came before frame k: it moved the robot to where frame k was taken.
+    profiles, actions, valid = _histories()
+    profiles[0, -1, CENTRE_LEFT] = _nearness(1.0)
+    actions[0, -1] = torch.tensor([0.5, 1.0])
+    still, _ = _histories()[1:]
+    assert torch.equal(egocentric_memory(profiles, actions, valid), egocentric_memory(profiles, still, valid))
+
+
+def test_old_frames_padding_and_far_points_are_forgotten() -> None:
+    profiles, actions, valid = _histories(3)
+    profiles[0, T - 16, CENTRE_LEFT] = _nearness(1.0)  # 16 frames ago: beyond the 15 kept
+    profiles[1, -2, CENTRE_LEFT] = _nearness(1.0)
+    valid[1, -2] = 0.0  # a row from before the episode began
+    # Seen 2.5 m ahead, then a half turn and 1 m driven away: over 3.5 m behind, beyond the map's 3 m.
+    profiles[2, 5, CENTRE_LEFT] = _nearness(2.5)
+    actions[2, 6:11, 1] = math.pi / (5 * CONTROL_PERIOD_S)
+    actions[2, 11:16, 0] = 1.0 / (5 * CONTROL_PERIOD_S)
+    assert torch.count_nonzero(egocentric_memory(profiles, actions, valid)) == 0
+    profiles[2, 5, CENTRE_LEFT] = _nearness(1.5)  # the same path from 1.5 m: about 2.5 m behind, kept
+    sector, range_m = _sector_and_range(egocentric_memory(profiles, actions, valid)[2])
+    lateral = 1.5 * float(sector_bearings(PROFILE_BINS)[CENTRE_LEFT])
+    assert sector == EGO_SECTORS // 2
+    assert range_m == pytest.approx(math.hypot(1.5 + CAMERA_FORWARD_M + 1.0, lateral), abs=1e-3)
+
+
+def test_the_nearest_point_of_a_direction_wins() -> None:
+    profiles, actions, valid = _histories()
+    profiles[0, -1, CENTRE_LEFT] = _nearness(1.5)
+    profiles[0, -3, CENTRE_LEFT] = _nearness(0.7)
+    _sector, range_m = _sector_and_range(egocentric_memory(profiles, actions, valid)[0])
+    assert range_m == pytest.approx(math.hypot(0.7 + CAMERA_FORWARD_M, 0.7 * float(sector_bearings(PROFILE_BINS)[CENTRE_LEFT])), abs=1e-4)
+
+
+def test_the_map_of_an_env_episode_matches_its_profiles_geometry() -> None:
+    # Real frames: every map point of a still robot lies within the camera's view.
+    from sim.env import CrowdNavEnv
+
+    env = CrowdNavEnv(scenario="static4")
+    obs, _ = env.reset(seed=3)
+    for _ in range(5):
+        obs, *_ = env.step(np.array([0.0, 0.0], np.float32))
+    env.close()
+    ego = egocentric_memory(torch.as_tensor(obs["depth_history"])[None], torch.as_tensor(obs["action_history"])[None],
+                            torch.as_tensor(obs["history_mask"])[None])[0]
+    half_view = math.degrees(math.atan(float(sector_bearings(PROFILE_BINS)[0]))) + 360 / EGO_SECTORS
+    directions = torch.nonzero(ego).flatten().tolist()
+    for sector in directions:
+        bearing = (sector * 360 / EGO_SECTORS + 180) % 360 - 180
+        assert abs(bearing) <= half_view
