@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from policy.checkpoint import save_policy
 from policy.networks import ActionScaler, obs_to_tensors
@@ -64,6 +63,11 @@ class DistillConfig:
     ego_sectors: int = 0
     """Directions of the egocentric memory (`policy.ego_memory`; implies the depth memory); with `init_from`
     a student without it is grown into one with it."""
+    near_weight: float = 1.0
+    """Weight of the samples taken within `near_gap_m` of an obstacle in the behaviour-cloning loss (1: all
+    alike). The student's collisions come from the few states beside an obstacle, a small share of a
+    dataset that is mostly open driving; the privileged gap picks them out at label time."""
+    near_gap_m: float = 0.5
     profile_lr_scale: float = 10.0
     """A grown student's depth-memory embedding learns this many times faster than the rest: grown at zero into
     a student already fitted without it, at the common rate its weights stayed near zero."""
@@ -141,12 +145,14 @@ class Dataset:
             "action_history": np.zeros((n, 20, 2), np.float32),
             "history_mask": np.zeros((n, 20), np.float32),
             "label": np.zeros((n, 2), np.float32),
+            "weight": np.ones(n, np.float32),
         }
         if self.profiles:
             self.arrays["depth_history"] = np.zeros((n, 20, PROFILE_BINS), np.uint8)
 
-    def add(self, obs: dict[str, np.ndarray], label: np.ndarray) -> None:
+    def add(self, obs: dict[str, np.ndarray], label: np.ndarray, weight: float = 1.0) -> None:
         i = self.cursor
+        self.arrays["weight"][i] = weight
         self.arrays["depth"][i] = quantise_depth(obs["depth"], self.depth_max_m)
         for key in ("target", "target_history", "action_history", "history_mask"):
             self.arrays[key][i] = obs[key]
@@ -157,12 +163,17 @@ class Dataset:
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, rng: np.random.Generator, batch: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        obs, label, _weight = self.sample_weighted(rng, batch)
+        return obs, label
+
+    def sample_weighted(self, rng: np.random.Generator, batch: int) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """(observations, teacher actions, loss weights) of `batch` samples drawn uniformly."""
         idx = rng.integers(0, self.size, batch)
         obs = {k: self.arrays[k][idx] for k in ("target", "target_history", "action_history", "history_mask")}
         obs["depth"] = dequantise_depth(self.arrays["depth"][idx], self.depth_max_m)
         if self.profiles:
             obs["depth_history"] = self.arrays["depth_history"][idx].astype(np.float32) / 255.0
-        return obs, self.arrays["label"][idx]
+        return obs, self.arrays["label"][idx], self.arrays["weight"][idx]
 
 
 class Distiller:
@@ -226,7 +237,8 @@ class Distiller:
             use_teacher = self.rng.random() < beta  # per-episode mixture keeps each rollout coherent
             while True:
                 label = teacher.act(env.privileged_state())
-                self.data.add(obs, label)
+                near = env.world.gaps().obstacle < self.config.near_gap_m
+                self.data.add(obs, label, self.config.near_weight if near else 1.0)
                 action = label if use_teacher else self.agent.act(obs)
                 obs, _r, terminated, truncated, info = env.step(action)
                 done += 1
@@ -238,11 +250,13 @@ class Distiller:
     def train(self, updates: int) -> float:
         losses = []
         for _ in range(updates):
-            obs, label = self.data.sample(self.rng, self.config.batch_size)
+            obs, label, weight = self.data.sample_weighted(self.rng, self.config.batch_size)
             tensors = obs_to_tensors(obs)
             predicted = self.agent.actor(self.agent.encoder(tensors))
             target = self.scaler.to_normalised(torch.as_tensor(label))
-            loss = F.mse_loss(predicted, target)
+            weight_t = torch.as_tensor(weight)
+            # Mean over the batch's weight, so near_weight = 1 is plain MSE and the step size does not grow.
+            loss = ((predicted - target) ** 2).mean(dim=-1).mul(weight_t).sum() / weight_t.sum()
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()

@@ -10,7 +10,8 @@ the sim, world (stamp to the frame leaving the world node; `colour_out`: its col
 render (colour, depth model, serialising) say how much of the camera stage is the simulator's own.
 `early_detect_share`: the steps whose detector ran on the colour frame before the depth frame was in.
 `realtime_priority`: each process's SCHED_FIFO priority as the kernel reports it (0: ordinary; the profile's
-`[realtime]` table, `robot.realtime`); `realtime=False` runs them all at ordinary priority, for comparison.
+`[realtime]` table, `robot.realtime`), and the listener's, which takes the sim base's (the world node's);
+`realtime=False` runs them all at ordinary priority, for comparison.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ import numpy as np
 from robot import topics
 from robot.messages import VelocityCommand
 from robot.platform import CONTROL_PERIOD_S
+from robot.realtime import apply_realtime, drop_realtime
+from robot.runtime import load_profile
 from robot.session import subscribe
 from robot.stack import ROBOT, Stack
 
@@ -80,6 +83,11 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                     stages[stage].append(values[key])
 
     stack = Stack(scenario, policy, camera=camera, realtime=realtime)
+    # The listener stands in for the base driver, which takes real-time priority as the sim world's base
+    # does: an ordinary listener would add its own wait for a core to every figure. Its session's threads,
+    # started in `stack.start`, inherit it; the nodes it spawns do not (reset on fork).
+    listener = apply_realtime(load_profile("sim").realtime.get("sim_world"), "bench listener",
+                              reset_on_fork=True) if realtime else 0
     try:
         stack.start()
         subs = [subscribe(stack.session, topics.CMD_SAFE, ROBOT, on_safe),
@@ -87,11 +95,13 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                 subscribe(stack.session, topics.DEBUG_POLICY, ROBOT, on_debug),
                 subscribe(stack.session, topics.DEBUG_SIM_WORLD, ROBOT, on_world)]
         records = stack.run_episodes(episodes, seed)
-        priorities = stack.realtime_priorities()  # now that every node has set itself up
+        priorities = {**stack.realtime_priorities(), "listener": listener}  # now every node has set itself up
         for sub in subs:
             sub.undeclare()
     finally:
         stack.stop()
+        if listener:
+            drop_realtime()
 
     def pct(values: list[float], q: float) -> float | None:
         return float(np.percentile(values, q)) if values else None

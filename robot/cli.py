@@ -138,6 +138,10 @@ def sim(
                   f"node logs in {stack.log_dir}", highlight=False, soft_wrap=True)
 
     def report(r) -> None:
+        if r.index == 0:  # every node is up by the first outcome: say how they are scheduled
+            priorities = stack.realtime_priorities()
+            said = ", ".join(f"{name} {p}" for name, p in priorities.items() if p) or "none (ordinary priority)"
+            console.print(f"real-time priority (SCHED_FIFO): {said}", highlight=False, soft_wrap=True)
         world = f" (world: {r.world_outcome})" if r.world_outcome and r.world_outcome != "aborted" else ""
         console.print(f"episode {r.index + 1:3d} seed {r.seed}: {r.outcome:9s}{world} {r.time_s:5.1f} s, "
                       f"min clearance {r.min_clearance_m:.2f} m  {r.supervisor_reason}", highlight=False)
@@ -352,6 +356,7 @@ def distill(
     depth_memory: Annotated[bool, typer.Option(help="The student's SAN also reads each step's depth profile (grown from --init-from).")] = False,
     ego_memory: Annotated[bool, typer.Option(help="The student's SAN also reads an egocentric map of the last 1.5 s built from the profiles and its actions (implies --depth-memory).")] = False,
     lr: Annotated[float, typer.Option(help="Adam learning rate of the student.")] = 3e-4,
+    near_weight: Annotated[float, typer.Option(help="Loss weight of samples within 0.5 m of an obstacle (1: all alike).")] = 1.0,
     eval_episodes: Annotated[int, typer.Option(help="dynamic12 episodes that judge each round (best_policy.pt).")] = 30,
 ) -> None:
     """Distil the privileged teacher into the depth student (DAgger): the fast variant of the shipped policy."""
@@ -363,7 +368,7 @@ def distill(
                         hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
                         full_teacher_for_crossing=full_teacher_for_crossing,
                         init_from=str(init_from) if init_from else None, depth_memory=depth_memory or ego_memory,
-                        ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr,
+                        ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr, near_weight=near_weight,
                         eval_episodes=eval_episodes, **extra)
     console.print(Distiller(cfg, run_dir).run())
 

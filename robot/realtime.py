@@ -31,8 +31,9 @@ def realtime_wanted(env: dict[str, str] | os._Environ = os.environ) -> bool:
     return env.get(ENV_SWITCH, "1").strip().lower() not in ("0", "false", "off", "no")
 
 
-def apply_realtime(priority: int | None, who: str) -> int:
-    """Put this process under SCHED_FIFO at `priority`; returns the priority it runs at (0: ordinary).
+def apply_realtime(priority: int | None, who: str, reset_on_fork: bool = False) -> int:
+    """Put the calling thread (a node's main thread: the process) under SCHED_FIFO at `priority`; returns the
+    priority it runs at (0: ordinary). `reset_on_fork`: processes it starts begin at ordinary priority.
 
     Never raises for want of privilege or of Linux: the node still runs, only without the priority.
     """
@@ -44,7 +45,8 @@ def apply_realtime(priority: int | None, who: str) -> int:
         log.warning("%s: no SCHED_FIFO on this platform; running at ordinary priority", who)
         return 0
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
     except PermissionError:
         log.warning("%s: may not take real-time priority %d (needs CAP_SYS_NICE or LimitRTPRIO=%d); running at "
                     "ordinary priority, so its latency depends on what else runs", who, priority, priority)
@@ -54,6 +56,12 @@ def apply_realtime(priority: int | None, who: str) -> int:
         return 0
     log.info("%s: SCHED_FIFO priority %d", who, priority)
     return priority
+
+
+def drop_realtime() -> None:
+    """Back to ordinary scheduling for the calling thread (after a measurement that wanted it)."""
+    if hasattr(os, "sched_setscheduler"):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def current_priority(pid: int) -> int:

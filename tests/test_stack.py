@@ -112,4 +112,6 @@ def test_commands_carry_the_frame_stamp_through_policy_and_safety():
     # The profile's real-time priorities, as the kernel reports them, where this user may take them.
     wanted = {name: load_profile("sim").realtime.get(name, 0) for name in ("router", "sim_world", "policy", "safety")}
     assert set(wanted.values()) != {0}
+    wanted["listener"] = wanted["sim_world"]
     assert result["realtime_priority"] == (wanted if may_take_realtime() else dict.fromkeys(wanted, 0))
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER, "the listener's priority ends with the benchmark"

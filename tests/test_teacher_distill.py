@@ -98,3 +98,26 @@ def test_fov_aware_teacher_can_keep_full_information_where_obstacles_cross() -> 
     assert teacher_for(room, True, full_for_crossing=True).config.fov_deg is None
     assert teacher_for(room, True).config.use_velocity, "fast walkers keep their velocity"
     assert teacher_for(brownian, True, full_for_crossing=True).config.fov_deg is not None
+
+
+def test_samples_beside_an_obstacle_weigh_more_and_weight_one_is_plain_mse(tmp_path) -> None:
+    import torch.nn.functional as F
+
+    from policy.networks import obs_to_tensors
+
+    config = DistillConfig(scenarios=("dynamic12",), rounds=1, steps_per_round=150, updates_per_round=1,
+                           batch_size=32, capacity=1000, eval_episodes=1, num_threads=1, near_weight=3.0)
+    distiller = Distiller(config, tmp_path)
+    distiller.collect(150, beta=1.0)
+    weights = distiller.data.arrays["weight"][: distiller.data.size]
+    assert set(np.unique(weights)) <= {1.0, 3.0} and (weights == 3.0).any() and (weights == 1.0).any()
+    # With every weight 1 the weighted loss is the mean squared error.
+    distiller.data.arrays["weight"][:] = 1.0
+    state = distiller.rng.bit_generator.state
+    obs, label, _ = distiller.data.sample_weighted(distiller.rng, 32)
+    with torch.no_grad():
+        expected = F.mse_loss(distiller.agent.actor(distiller.agent.encoder(obs_to_tensors(obs))),
+                              distiller.scaler.to_normalised(torch.as_tensor(label))).item()
+    distiller.rng.bit_generator.state = state
+    distiller.optimizer.param_groups[0]["lr"] = 0.0  # measure the loss, leave the student as it is
+    assert distiller.train(1) == pytest.approx(expected, rel=1e-5)
