@@ -72,6 +72,12 @@ class DistillConfig:
     """A grown student's depth-memory embedding learns this many times faster than the rest: grown at zero into
     a student already fitted without it, at the common rate its weights stayed near zero."""
 
+    def __post_init__(self) -> None:
+        if not self.near_weight > 0.0 or not self.near_gap_m > 0.0:
+            raise ValueError(f"near_weight and near_gap_m must be > 0, got {self.near_weight} and {self.near_gap_m}")
+        if self.ego_sectors < 0:
+            raise ValueError(f"ego_sectors must be >= 0, got {self.ego_sectors}")
+
 
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.

@@ -364,12 +364,15 @@ def distill(
     from policy.ego_memory import EGO_SECTORS
 
     extra = {"beta_schedule": tuple(float(b) for b in beta.split(","))} if beta else {}
-    cfg = DistillConfig(rounds=rounds, steps_per_round=steps_per_round, updates_per_round=updates_per_round,
-                        hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
-                        full_teacher_for_crossing=full_teacher_for_crossing,
-                        init_from=str(init_from) if init_from else None, depth_memory=depth_memory or ego_memory,
-                        ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr, near_weight=near_weight,
-                        eval_episodes=eval_episodes, **extra)
+    try:
+        cfg = DistillConfig(rounds=rounds, steps_per_round=steps_per_round, updates_per_round=updates_per_round,
+                            hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
+                            full_teacher_for_crossing=full_teacher_for_crossing,
+                            init_from=str(init_from) if init_from else None, depth_memory=depth_memory or ego_memory,
+                            ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr, near_weight=near_weight,
+                            eval_episodes=eval_episodes, **extra)
+    except ValueError as exc:
+        _fail(f"distill: {exc}")
     console.print(Distiller(cfg, run_dir).run())
 
 

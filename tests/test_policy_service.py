@@ -318,7 +318,9 @@ def node_log(tmp_path: Path) -> str:
 class Camera:
     """Publishes colour+depth pairs with fresh stamps from a thread, as the camera driver would."""
 
-    def __init__(self, session: zenoh.Session, frames: Frames, rate_hz: float = 20.0) -> None:
+    def __init__(self, session: zenoh.Session, frames: Frames, rate_hz: float = 20.0, depth_lag_s: float = 0.0) -> None:
+        self.depth_lag_s = depth_lag_s
+        """Send each depth frame this long after its colour frame, as the sim camera's depth model makes it later."""
         self.colour = TypedPublisher(session, CAMERA_COLOR, ROBOT)
         self.depth = TypedPublisher(session, CAMERA_DEPTH, ROBOT)
         self.frames = frames
@@ -338,6 +340,8 @@ class Camera:
         while not self._stop.is_set():
             colour, depth = self.frames.images(time.time_ns())
             self.colour.put(colour)
+            if self.depth_lag_s:
+                self._stop.wait(self.depth_lag_s)
             self.depth.put(depth)
             self.sent += 1
             next_s += self.period_s
@@ -431,6 +435,12 @@ def test_node_publishes_commands_at_the_control_rate(
         assert wait_until(lambda: received.last_debug().get("episode_resets") == 1.0, 3.0)
         assert received.last_debug()["history_steps"] < steps_before
         assert wait_until(lambda: received.last_debug().get("episode") == 7.0, 3.0)
+
+        # Depth 30 ms behind its colour frame: the node detects in the colour frame while it waits.
+        camera.stop()
+        camera = Camera(session, frames, depth_lag_s=0.03).start()
+        seen_debug = len(received.debug)
+        assert wait_until(lambda: any(d.values.get("early_detect") == 1.0 for d in received.debug[seen_debug:]), 5.0)
 
         # No frames: no commands (the supervisor's stale-policy timeout stops the robot), but counted.
         camera.stop()

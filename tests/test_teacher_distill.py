@@ -121,3 +121,13 @@ def test_samples_beside_an_obstacle_weigh_more_and_weight_one_is_plain_mse(tmp_p
     distiller.rng.bit_generator.state = state
     distiller.optimizer.param_groups[0]["lr"] = 0.0  # measure the loss, leave the student as it is
     assert distiller.train(1) == pytest.approx(expected, rel=1e-5)
+
+
+def test_distill_refuses_a_weight_that_is_not_positive(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "robot.cli", "distill", "--near-weight", "0", "--run-dir",
+                           str(tmp_path / "run")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "near_weight" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "run").exists()
