@@ -11,7 +11,9 @@ render (colour, depth model, serialising) say how much of the camera stage is th
 `early_detect_share`: the steps whose detector ran on the colour frame before the depth frame was in.
 `realtime_priority`: each process's SCHED_FIFO priority as the kernel reports it (0: ordinary; the profile's
 `[realtime]` table, `robot.realtime`), and the listener's, which takes the sim base's (the world node's);
-`realtime=False` runs them all at ordinary priority, for comparison.
+`cpu_wakeup_latency_us`: the kernel's PM QoS CPU latency bound during the run (the profile's `[cpu]`, held
+by the nodes; the kernel's default of 2e9 means none). `realtime=False` runs them all at ordinary priority and
+without the bound, for comparison.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 from robot import topics
 from robot.messages import VelocityCommand
 from robot.platform import CONTROL_PERIOD_S
-from robot.realtime import apply_realtime, drop_realtime
+from robot.realtime import apply_realtime, current_cpu_wakeup_latency_us, drop_realtime
 from robot.runtime import load_profile
 from robot.session import subscribe
 from robot.stack import ROBOT, Stack
@@ -96,6 +98,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                 subscribe(stack.session, topics.DEBUG_SIM_WORLD, ROBOT, on_world)]
         records = stack.run_episodes(episodes, seed)
         priorities = {**stack.realtime_priorities(), "listener": listener}  # now every node has set itself up
+        wakeup_us = current_cpu_wakeup_latency_us()
         for sub in subs:
             sub.undeclare()
     finally:
@@ -112,6 +115,7 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
             "scenario": scenario,
             "camera": camera or "profile",
             "realtime_priority": priorities,
+            "cpu_wakeup_latency_us": wakeup_us,
             "episodes": len(records),
             "frame_to_safe_ms": {"p50": pct(safe_ms, 50), "p99": pct(safe_ms, 99), "n": len(safe_ms)},
             "frame_to_policy_ms": {"p50": pct(policy_ms, 50), "p99": pct(policy_ms, 99), "n": len(policy_ms)},

@@ -10,12 +10,20 @@ The profile's `[realtime]` table gives a priority per process (`Profile.realtime
 CAP_SYS_NICE or an RLIMIT_RTPRIO at least that high (systemd: `LimitRTPRIO=`); without them the process
 runs as it was and says so once. `SANAV_REALTIME=0` in the environment turns it off (benchmarks compare).
 Applied at start-up, before the zenoh session opens, so every thread the process starts inherits it.
+
+A priority decides who runs when a core is free; how fast an idle core wakes is the other half. The profile's
+`[cpu] wakeup_latency_us` asks the kernel's PM QoS (`/dev/cpu_dma_latency`, as tuned's latency-performance
+profile and cyclictest do) to keep every core in idle states that wake within that time; 0 means polling.
+On a VM an idle vCPU otherwise halts and the host may run it elsewhere when it wakes, with cold caches.
+The request holds while the process keeps the file open, so each node holds its own (the kernel takes the
+smallest) and a node that exits lets the cores sleep again. It costs power: the cores no longer sleep deeply.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import struct
 import threading
 
 log = logging.getLogger("sanav.realtime")
@@ -24,6 +32,7 @@ PRIORITY_MIN = 1
 PRIORITY_MAX = 49
 """Below the kernel's own threaded interrupts (50) and its watchdogs (99)."""
 ENV_SWITCH = "SANAV_REALTIME"
+PM_QOS_DEVICE = "/dev/cpu_dma_latency"
 
 
 def realtime_wanted(env: dict[str, str] | os._Environ = os.environ) -> bool:
@@ -56,6 +65,41 @@ def apply_realtime(priority: int | None, who: str, reset_on_fork: bool = False) 
         return 0
     log.info("%s: SCHED_FIFO priority %d", who, priority)
     return priority
+
+
+def hold_cpu_wakeup_latency(latency_us: int | None, who: str, device: str = PM_QOS_DEVICE) -> int | None:
+    """Ask the kernel to keep cores within `latency_us` of waking, for as long as this process lives.
+
+    Returns the open descriptor that holds the request (None: not asked, switched off, or refused; a refusal
+    is logged once). Close it to drop the request; the kernel drops it when the process exits.
+    """
+    if latency_us is None or not realtime_wanted():
+        return None
+    if latency_us < 0:
+        raise ValueError(f"{who}: CPU wake-up latency must be >= 0 us, got {latency_us}")
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError as exc:
+        log.warning("%s: may not hold the CPU wake-up latency at %d us (%s: %s); cores sleep as they like",
+                    who, latency_us, device, exc.strerror)
+        return None
+    try:
+        os.write(fd, struct.pack("i", latency_us))
+    except OSError as exc:
+        os.close(fd)
+        log.warning("%s: CPU wake-up latency %d us refused (%s)", who, latency_us, exc.strerror)
+        return None
+    log.info("%s: holding CPU wake-up latency <= %d us", who, latency_us)
+    return fd
+
+
+def current_cpu_wakeup_latency_us(device: str = PM_QOS_DEVICE) -> int | None:
+    """The kernel's effective PM QoS CPU latency bound (the smallest request held), None where unreadable."""
+    try:
+        with open(device, "rb") as fh:
+            return struct.unpack("i", fh.read(4))[0]
+    except (OSError, struct.error):
+        return None
 
 
 def drop_realtime() -> None:

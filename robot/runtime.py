@@ -38,7 +38,7 @@ import msgspec
 import zenoh
 
 from robot.messages import Heartbeat
-from robot.realtime import PRIORITY_MAX, PRIORITY_MIN, apply_realtime
+from robot.realtime import PRIORITY_MAX, PRIORITY_MIN, apply_realtime, hold_cpu_wakeup_latency
 from robot.session import (
     DEFAULT_ROUTER_ENDPOINT,
     TypedPublisher,
@@ -95,6 +95,11 @@ class Timeouts(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """How long a node waits for the router at start-up."""
 
 
+class CpuSettings(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    wakeup_latency_us: Annotated[int, msgspec.Meta(ge=0)] | None = None
+    """PM QoS request every node holds while it runs (`robot.realtime.hold_cpu_wakeup_latency`); None: none."""
+
+
 class Profile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """One deployment profile, decoded strictly from TOML (an unknown key is an error, not ignored)."""
 
@@ -106,6 +111,7 @@ class Profile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     timeouts: Timeouts = msgspec.field(default_factory=Timeouts)
     nodes: dict[str, dict[str, Any]] = msgspec.field(default_factory=dict)
     realtime: dict[str, RealtimePriority] = msgspec.field(default_factory=dict)
+    cpu: CpuSettings = msgspec.field(default_factory=CpuSettings)
     """SCHED_FIFO priority per process on the frame-to-wheel path, by node name (and `router` for the router
     the bringup starts); the rest run at ordinary priority (`robot.realtime`)."""
 
@@ -429,6 +435,7 @@ def run_node(
 
     # Before the session opens: the threads zenoh starts inherit the scheduling policy.
     apply_realtime(profile.realtime.get(name), name)
+    wakeup_hold = hold_cpu_wakeup_latency(profile.cpu.wakeup_latency_us, name)
     with _SignalStop(stop):
         try:
             session = open_client(profile.zenoh.router, connect_timeout_s=profile.timeouts.connect_s)
@@ -461,6 +468,8 @@ def run_node(
                 token.undeclare()
             session.close()
             notifier.close()
+            if wakeup_hold is not None:
+                os.close(wakeup_hold)  # the request ends with the node
     return exit_code
 
 

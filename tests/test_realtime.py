@@ -53,3 +53,27 @@ def test_a_process_that_is_gone_reads_as_ordinary() -> None:
     proc.wait()
     assert current_priority(proc.pid) == 0
     assert current_priority(os.getpid()) == 0, "the test runner itself stays ordinary"
+
+
+HOLDER = """
+import sys, time
+from robot.realtime import current_cpu_wakeup_latency_us, hold_cpu_wakeup_latency
+fd = hold_cpu_wakeup_latency(int(sys.argv[1]), "probe")
+print(fd is not None, current_cpu_wakeup_latency_us(), flush=True)
+"""
+
+
+def test_a_node_holds_the_cpu_wakeup_latency_while_it_lives() -> None:
+    from robot.realtime import PM_QOS_DEVICE, current_cpu_wakeup_latency_us
+
+    before = current_cpu_wakeup_latency_us()
+    proc = subprocess.run([sys.executable, "-c", HOLDER, "7"], capture_output=True, text=True, timeout=60, check=True)
+    held, during = proc.stdout.split()
+    if os.access(PM_QOS_DEVICE, os.W_OK):
+        assert held == "True" and int(during) <= 7
+        assert current_cpu_wakeup_latency_us() == before, "the request ends with the process"
+    else:
+        assert held == "False" and "may not hold the CPU wake-up latency" in proc.stderr
+    off = subprocess.run([sys.executable, "-c", HOLDER, "7"], capture_output=True, text=True, timeout=60, check=True,
+                         env={**os.environ, "SANAV_REALTIME": "0"})
+    assert off.stdout.split()[0] == "False"
