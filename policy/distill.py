@@ -168,11 +168,7 @@ class Dataset:
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, rng: np.random.Generator, batch: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
-        obs, label, _weight = self.sample_weighted(rng, batch)
-        return obs, label
-
-    def sample_weighted(self, rng: np.random.Generator, batch: int) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    def sample(self, rng: np.random.Generator, batch: int) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
         """(observations, teacher actions, loss weights) of `batch` samples drawn uniformly."""
         idx = rng.integers(0, self.size, batch)
         obs = {k: self.arrays[k][idx] for k in ("target", "target_history", "action_history", "history_mask")}
@@ -243,8 +239,7 @@ class Distiller:
             use_teacher = self.rng.random() < beta  # per-episode mixture keeps each rollout coherent
             while True:
                 label = teacher.act(env.privileged_state())
-                near = env.world.gaps().obstacle < self.config.near_gap_m
-                self.data.add(obs, label, self.config.near_weight if near else 1.0)
+                self.data.add(obs, label, self.sample_weight(env))
                 action = label if use_teacher else self.agent.act(obs)
                 obs, _r, terminated, truncated, info = env.step(action)
                 done += 1
@@ -253,10 +248,16 @@ class Distiller:
                     break
         return outcomes
 
+    def sample_weight(self, env) -> float:
+        """`near_weight` for a state within `near_gap_m` of an obstacle (the privileged gap), else 1."""
+        if self.config.near_weight == 1.0:
+            return 1.0  # the gap is not needed
+        return self.config.near_weight if env.world.gaps().obstacle < self.config.near_gap_m else 1.0
+
     def train(self, updates: int) -> float:
         losses = []
         for _ in range(updates):
-            obs, label, weight = self.data.sample_weighted(self.rng, self.config.batch_size)
+            obs, label, weight = self.data.sample(self.rng, self.config.batch_size)
             tensors = obs_to_tensors(obs)
             predicted = self.agent.actor(self.agent.encoder(tensors))
             target = self.scaler.to_normalised(torch.as_tensor(label))

@@ -25,6 +25,7 @@ import logging
 import os
 import struct
 import threading
+from collections.abc import Mapping
 
 log = logging.getLogger("sanav.realtime")
 
@@ -35,7 +36,7 @@ ENV_SWITCH = "SANAV_REALTIME"
 PM_QOS_DEVICE = "/dev/cpu_dma_latency"
 
 
-def realtime_wanted(env: dict[str, str] | os._Environ = os.environ) -> bool:
+def realtime_wanted(env: Mapping[str, str] = os.environ) -> bool:
     """False where `SANAV_REALTIME` is 0/false/off/no."""
     return env.get(ENV_SWITCH, "1").strip().lower() not in ("0", "false", "off", "no")
 

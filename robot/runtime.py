@@ -14,7 +14,8 @@ A node is a `Node` subclass with `setup`, `step` and `teardown`; `run_node` give
 
 Profiles (`robot/profiles/{sim,real,hil}.toml`, or any TOML path) hold the router endpoint, the robot's
 name, rates and timeouts, per-node options under `[nodes.<name>]`, and the real-time priorities of the
-processes on the frame-to-wheel path under `[realtime]` (`robot.realtime`), taken before the session opens.
+processes on the frame-to-wheel path under `[realtime]` and the CPU wake-up bound every node holds under
+`[cpu]` (`robot.realtime`), both taken before the session opens.
 """
 
 from __future__ import annotations
@@ -111,9 +112,9 @@ class Profile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     timeouts: Timeouts = msgspec.field(default_factory=Timeouts)
     nodes: dict[str, dict[str, Any]] = msgspec.field(default_factory=dict)
     realtime: dict[str, RealtimePriority] = msgspec.field(default_factory=dict)
-    cpu: CpuSettings = msgspec.field(default_factory=CpuSettings)
     """SCHED_FIFO priority per process on the frame-to-wheel path, by node name (and `router` for the router
     the bringup starts); the rest run at ordinary priority (`robot.realtime`)."""
+    cpu: CpuSettings = msgspec.field(default_factory=CpuSettings)
 
     def __post_init__(self) -> None:
         check_name("robot", self.robot)

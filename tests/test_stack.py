@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from robot.realtime import may_take_realtime
+from robot.realtime import PM_QOS_DEVICE, may_take_realtime
 from robot.runtime import load_profile
 
 
@@ -114,5 +114,9 @@ def test_commands_carry_the_frame_stamp_through_policy_and_safety():
     wanted = {name: load_profile("sim").realtime.get(name, 0) for name in ("router", "sim_world", "policy", "safety")}
     assert set(wanted.values()) != {0}
     wanted["listener"] = wanted["sim_world"]
-    assert result["realtime_priority"] == (wanted if may_take_realtime() else dict.fromkeys(wanted, 0))
+    assert result["realtime_priority"] == (wanted if may_take_realtime(max(wanted.values()))
+                                           else dict.fromkeys(wanted, 0))
+    # The nodes held the profile's CPU wake-up bound while they ran, where this user may write the device.
+    if os.access(PM_QOS_DEVICE, os.W_OK):
+        assert result["cpu_wakeup_latency_us"] == load_profile("sim").cpu.wakeup_latency_us
     assert os.sched_getscheduler(0) == os.SCHED_OTHER, "the listener's priority ends with the benchmark"

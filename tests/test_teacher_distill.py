@@ -82,7 +82,7 @@ def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_awar
         assert fast["params"] == [resumed.agent.encoder.san.embed_profile.weight]
         assert fast["lr"] == pytest.approx(config.lr * config.profile_lr_scale)
         resumed.collect(40, beta=0.0)
-        obs, _label = resumed.data.sample(np.random.default_rng(0), 8)
+        obs, _label, _weight = resumed.data.sample(np.random.default_rng(0), 8)
         assert obs["depth_history"].shape == (8, 20, 16) and 0.0 < obs["depth_history"].max() <= 1.0
         assert resumed.train(2) > 0.0
 
@@ -114,7 +114,7 @@ def test_samples_beside_an_obstacle_weigh_more_and_weight_one_is_plain_mse(tmp_p
     # With every weight 1 the weighted loss is the mean squared error.
     distiller.data.arrays["weight"][:] = 1.0
     state = distiller.rng.bit_generator.state
-    obs, label, _ = distiller.data.sample_weighted(distiller.rng, 32)
+    obs, label, _ = distiller.data.sample(distiller.rng, 32)
     with torch.no_grad():
         expected = F.mse_loss(distiller.agent.actor(distiller.agent.encoder(obs_to_tensors(obs))),
                               distiller.scaler.to_normalised(torch.as_tensor(label))).item()
