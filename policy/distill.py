@@ -55,6 +55,10 @@ class DistillConfig:
     fov_aware_teacher: bool = False
     full_teacher_for_crossing: bool = False
     """With fov_aware_teacher: scenarios whose obstacles cut across the path keep the full teacher."""
+    teacher_gap_m: float | None = None
+    """The teacher's safety gap (`TeacherConfig.safety_gap_m`); None: its default."""
+    teacher_memory_s: float | None = None
+    """How long the FOV-aware teacher remembers an obstacle it saw (`TeacherConfig.memory_s`); None: its default."""
     init_from: str | None = None
     """A san-td3 checkpoint to start the student from (continues an earlier distillation)."""
     depth_memory: bool = False
@@ -77,14 +81,20 @@ class DistillConfig:
             raise ValueError(f"near_weight and near_gap_m must be > 0, got {self.near_weight} and {self.near_gap_m}")
         if self.ego_sectors < 0:
             raise ValueError(f"ego_sectors must be >= 0, got {self.ego_sectors}")
+        for name in ("teacher_gap_m", "teacher_memory_s"):
+            value = getattr(self, name)
+            if value is not None and not value > 0.0:
+                raise ValueError(f"{name} must be > 0, got {value}")
 
 
-def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -> PrivilegedTeacher:
+def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
+                memory_s: float | None = None) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
     `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
     `full_for_crossing` keeps full information where obstacles cut across the path (crossing motions, or
-    fast walkers), whose students lost most to the limited teacher.
+    fast walkers), whose students lost most to the limited teacher. `safety_gap_m` and `memory_s`, when
+    given, replace the planner's defaults.
     """
     obstacles = env.scenario.obstacles
     fast = obstacles.speed_max_mps > 0.5
@@ -94,6 +104,10 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False) -
         # What one depth frame and the action history can explain: obstacles seen lately, where they stand
         # (not how they move, except for fast walkers, who must be led), and keeping the way it turns.
         config = replace(config, fov_deg=env.camera.hfov_deg, use_velocity=fast, turn_consistency_weight=0.2)
+    if safety_gap_m is not None:
+        config = replace(config, safety_gap_m=safety_gap_m)
+    if memory_s is not None:
+        config = replace(config, memory_s=memory_s)
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
 
@@ -191,7 +205,8 @@ class Distiller:
         torch.set_num_threads(config.num_threads)
         self.rng = np.random.default_rng(config.seed)
         self.envs = {name: CrowdNavEnv(scenario=name) for name in config.scenarios}
-        self.teachers = {name: teacher_for(env, config.fov_aware_teacher, config.full_teacher_for_crossing)
+        self.teachers = {name: teacher_for(env, config.fov_aware_teacher, config.full_teacher_for_crossing,
+                                           config.teacher_gap_m, config.teacher_memory_s)
                          for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
         grown: set[str] = set()

@@ -56,22 +56,24 @@ class EpisodeResult:
 class TeacherController:
     """The privileged teacher behind the Controller interface: it reads the env's true state, not the obs.
 
-    For evaluation only (it shows the ceiling the depth student is distilled from); never deployable.
+    For evaluation only (it shows the ceiling the depth student is distilled from); never deployable. The
+    settings are `teacher_for`'s, as `sanav distill` passes them.
     """
 
     name = "teacher"
 
-    def __init__(self, fov_aware: bool = False) -> None:
+    def __init__(self, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
+                 memory_s: float | None = None) -> None:
         self.env = None
         self.teacher = None
-        self.fov_aware = fov_aware
+        self.settings = (fov_aware, full_for_crossing, safety_gap_m, memory_s)
         self.name = "teacher-fov" if fov_aware else "teacher"
 
     def bind(self, env) -> None:
         from policy.distill import teacher_for
 
         if env is not self.env:
-            self.env, self.teacher = env, teacher_for(env, self.fov_aware)
+            self.env, self.teacher = env, teacher_for(env, *self.settings)
 
     def reset(self) -> None:
         if self.teacher is not None:
@@ -81,15 +83,38 @@ class TeacherController:
         return self.teacher.act(self.env.privileged_state())
 
 
+TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s"}
+
+
+def parse_teacher_spec(spec: str) -> TeacherController:
+    """'teacher' or 'teacher-fov', optionally with ':gap=M,memory=S,crossing=full' (`sanav distill`'s
+    --teacher-gap, --teacher-memory and --full-teacher-for-crossing)."""
+    kind, _, options = spec.partition(":")
+    kwargs: dict[str, Any] = {"fov_aware": kind == "teacher-fov"}
+    for item in filter(None, options.split(",")):
+        key, _, value = item.partition("=")
+        if key == "crossing" and value == "full":
+            kwargs["full_for_crossing"] = True
+            continue
+        try:
+            number = float(value)
+        except ValueError:
+            number = float("nan")
+        if key not in TEACHER_OPTIONS or not number > 0.0:
+            raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0) or crossing=full")
+        kwargs[TEACHER_OPTIONS[key]] = number
+    return TeacherController(**kwargs)
+
+
 def make_controller(spec: str) -> Controller:
-    """'scripted' for the baseline, 'teacher' (or 'teacher-fov', limited to what the camera saw) for the
-    privileged planner, or a checkpoint path."""
+    """'scripted' for the baseline, 'teacher' (or 'teacher-fov', limited to what the camera saw; either with
+    options, see `parse_teacher_spec`) for the privileged planner, or a checkpoint path."""
     if spec == "scripted":
         from policy.scripted import ScriptedController
 
         return ScriptedController()
-    if spec in ("teacher", "teacher-fov"):
-        return TeacherController(fov_aware=spec == "teacher-fov")
+    if spec.partition(":")[0] in ("teacher", "teacher-fov"):
+        return parse_teacher_spec(spec)
     from policy.checkpoint import load_controller
 
     return load_controller(spec)

@@ -180,7 +180,7 @@ def eval_cmd(
     scenario: Annotated[str, typer.Option(help="Built-in scenario name or a TOML file.")] = "dynamic8",
     episodes: Annotated[int, typer.Option(min=1, help="Episodes; episode i uses seed + i.")] = 200,
     seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
-    policy: Annotated[str, typer.Option(help="'shipped', 'scripted' or a checkpoint path.")] = DEFAULT_POLICY,
+    policy: Annotated[str, typer.Option(help="'shipped', 'scripted', a checkpoint path, or 'teacher' / 'teacher-fov' (the privileged planner; options as :gap=0.2,memory=2.0,crossing=full).")] = DEFAULT_POLICY,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the summary as JSON here.")] = None,
     plot: Annotated[Path | None, typer.Option(help="Write a trajectory plot (PNG) of the first episodes.")] = None,
     plot_episodes: Annotated[int, typer.Option(help="Episodes drawn in the plot.")] = 8,
@@ -201,7 +201,14 @@ def eval_cmd(
 
     _scenario_or_exit(scenario)
     policy = _resolve_policy(policy)
-    if policy not in ("scripted", "teacher", "teacher-fov"):
+    if policy.partition(":")[0] in ("teacher", "teacher-fov"):
+        from policy.evaluation import parse_teacher_spec
+
+        try:
+            parse_teacher_spec(policy)
+        except ValueError as exc:
+            _fail(f"policy {policy}: {exc}")
+    elif policy != "scripted":
         from policy.checkpoint import CheckpointError, load_agent
 
         if not Path(policy).is_file():
@@ -351,6 +358,8 @@ def distill(
     num_threads: Annotated[int, typer.Option(help="torch threads (1 on a busy machine).")] = 1,
     fov_aware_teacher: Annotated[bool, typer.Option(help="Teacher plans only around obstacles the camera saw lately.")] = False,
     full_teacher_for_crossing: Annotated[bool, typer.Option(help="With --fov-aware-teacher: full information where obstacles cross the path.")] = False,
+    teacher_gap: Annotated[float | None, typer.Option(help="The teacher's safety gap in m (default 0.12).")] = None,
+    teacher_memory: Annotated[float | None, typer.Option(help="How long the FOV-aware teacher remembers what it saw, s (default 1.5).")] = None,
     init_from: Annotated[Path | None, typer.Option(help="Start the student from this san-td3 checkpoint.")] = None,
     beta: Annotated[str | None, typer.Option(help="Teacher share per round, comma-separated (default 1,.5,.3,.2,.1).")] = None,
     depth_memory: Annotated[bool, typer.Option(help="The student's SAN also reads each step's depth profile (grown from --init-from).")] = False,
@@ -367,8 +376,8 @@ def distill(
     try:
         cfg = DistillConfig(rounds=rounds, steps_per_round=steps_per_round, updates_per_round=updates_per_round,
                             hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
-                            full_teacher_for_crossing=full_teacher_for_crossing,
-                            init_from=str(init_from) if init_from else None, depth_memory=depth_memory or ego_memory,
+                            full_teacher_for_crossing=full_teacher_for_crossing, teacher_gap_m=teacher_gap,
+                            teacher_memory_s=teacher_memory, init_from=str(init_from) if init_from else None, depth_memory=depth_memory or ego_memory,
                             ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr, near_weight=near_weight,
                             eval_episodes=eval_episodes, **extra)
     except ValueError as exc:

@@ -131,3 +131,52 @@ def test_distill_refuses_a_weight_that_is_not_positive(tmp_path) -> None:
                            str(tmp_path / "run")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "near_weight" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval() -> None:
+    from policy.distill import teacher_for
+    from policy.evaluation import make_controller, parse_teacher_spec
+    from sim.env import CrowdNavEnv
+
+    env = CrowdNavEnv(scenario="dynamic8")
+    default = teacher_for(env, True).config
+    tuned = teacher_for(env, True, safety_gap_m=0.2, memory_s=2.0).config
+    assert (tuned.safety_gap_m, tuned.memory_s) == (0.2, 2.0)
+    assert dataclasses.replace(tuned, safety_gap_m=default.safety_gap_m, memory_s=default.memory_s) == default
+    controller = make_controller("teacher-fov:gap=0.2,memory=2.0,crossing=full")
+    controller.bind(env)
+    assert controller.teacher.config == teacher_for(env, True, True, 0.2, 2.0).config
+    assert make_controller("teacher").settings == (False, False, None, None)
+    for bad in ("teacher-fov:gap=0", "teacher-fov:memory=x", "teacher:speed=1"):
+        with pytest.raises(ValueError, match="teacher option"):
+            parse_teacher_spec(bad)
+    with pytest.raises(ValueError, match="teacher_gap_m"):
+        DistillConfig(teacher_gap_m=-0.1)
+
+
+def test_a_wider_gap_keeps_the_teacher_further_from_a_standing_obstacle() -> None:
+    # An obstacle just beside the straight line to the target: the default gap passes it closer.
+    scene = state([[1.2, 0.42]], [[0.0, 0.0]])
+    closest = {}
+    for gap in (0.12, 0.3):
+        teacher = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(safety_gap_m=gap))
+        pose, gaps = np.zeros(3), []
+        for _ in range(40):
+            v, w = teacher.act({**scene, "robot_pose": pose})
+            pose = pose + CONTROL_PERIOD_S * np.array([v * np.cos(pose[2]), v * np.sin(pose[2]), w])
+            gaps.append(np.linalg.norm(pose[:2] - scene["obstacle_xy"][0]) - RADIUS - 0.105)
+        closest[gap] = min(gaps)
+    assert closest[0.3] > closest[0.12] and closest[0.3] >= 0.3 - 0.02
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["distill", "--teacher-gap", "0"], "teacher_gap_m"),
+    (["eval", "--policy", "teacher-fov:gap=-1", "--episodes", "1"], "teacher option"),
+])
+def test_bad_teacher_settings_are_refused_with_a_message(tmp_path, argv, message) -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "robot.cli", *argv, *(["--run-dir", str(tmp_path / "run")]
+                           if argv[0] == "distill" else [])], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
