@@ -18,7 +18,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -72,6 +72,10 @@ class DistillConfig:
     alike). The student's collisions come from the few states beside an obstacle, a small share of a
     dataset that is mostly open driving; the privileged gap picks them out at label time."""
     near_gap_m: float = 0.5
+    regret_weight: float = 0.0
+    """Weight of the regret loss (0: off): the teacher's regret of the student's command, read off the
+    teacher's candidate grid (`PrivilegedTeacher.act_with_regret`, bilinear between candidates). Regression
+    alone averages two good ways round into the bad one between them; the regret says which is worse."""
     profile_lr_scale: float = 10.0
     """A grown student's depth-memory embedding learns this many times faster than the rest: grown at zero into
     a student already fitted without it, at the common rate its weights stayed near zero."""
@@ -79,6 +83,8 @@ class DistillConfig:
     def __post_init__(self) -> None:
         if not self.near_weight > 0.0 or not self.near_gap_m > 0.0:
             raise ValueError(f"near_weight and near_gap_m must be > 0, got {self.near_weight} and {self.near_gap_m}")
+        if not self.regret_weight >= 0.0:
+            raise ValueError(f"regret_weight must be >= 0, got {self.regret_weight}")
         if self.ego_sectors < 0:
             raise ValueError(f"ego_sectors must be >= 0, got {self.ego_sectors}")
         for name in ("teacher_gap_m", "teacher_memory_s"):
@@ -151,6 +157,8 @@ class Dataset:
     depth_max_m: float
     profiles: bool = False
     """Keep the depth histories too (a student with a depth memory): 320 bytes a sample, else not stored."""
+    regret_grid: tuple[int, int] | None = None
+    """Keep the teacher's regret grid of this shape (`DistillConfig.regret_weight`), as float16."""
     size: int = 0
     cursor: int = 0
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
@@ -169,10 +177,15 @@ class Dataset:
         }
         if self.profiles:
             self.arrays["depth_history"] = np.zeros((n, 20, PROFILE_BINS), np.uint8)
+        if self.regret_grid is not None:
+            self.arrays["regret"] = np.zeros((n, *self.regret_grid), np.float16)
 
-    def add(self, obs: dict[str, np.ndarray], label: np.ndarray, weight: float = 1.0) -> None:
+    def add(self, obs: dict[str, np.ndarray], label: np.ndarray, weight: float = 1.0,
+            regret: np.ndarray | None = None) -> None:
         i = self.cursor
         self.arrays["weight"][i] = weight
+        if self.regret_grid is not None:
+            self.arrays["regret"][i] = regret
         self.arrays["depth"][i] = quantise_depth(obs["depth"], self.depth_max_m)
         for key in ("target", "target_history", "action_history", "history_mask"):
             self.arrays[key][i] = obs[key]
@@ -182,14 +195,43 @@ class Dataset:
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, rng: np.random.Generator, batch: int) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-        """(observations, teacher actions, loss weights) of `batch` samples drawn uniformly."""
+    def sample(self, rng: np.random.Generator, batch: int) -> Batch:
+        """`batch` samples drawn uniformly."""
         idx = rng.integers(0, self.size, batch)
         obs = {k: self.arrays[k][idx] for k in ("target", "target_history", "action_history", "history_mask")}
         obs["depth"] = dequantise_depth(self.arrays["depth"][idx], self.depth_max_m)
         if self.profiles:
             obs["depth_history"] = self.arrays["depth_history"][idx].astype(np.float32) / 255.0
-        return obs, self.arrays["label"][idx], self.arrays["weight"][idx]
+        regret = self.arrays["regret"][idx].astype(np.float32) if self.regret_grid is not None else None
+        return Batch(obs, self.arrays["label"][idx], self.arrays["weight"][idx], regret)
+
+
+class Batch(NamedTuple):
+    """Student observations, teacher actions, loss weights and (when kept) the teacher's regret grids."""
+
+    obs: dict[str, np.ndarray]
+    label: np.ndarray
+    weight: np.ndarray
+    regret: np.ndarray | None
+
+
+def interpolate_regret(regret: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """The regret of normalised commands (B, 2), bilinear on (B, V, W) grids spanning [-1, 1] in v and w.
+
+    Bilinear so that its gradient in the command is defined between the teacher's candidates.
+    """
+    grid = torch.tensor(regret.shape[1:], dtype=action.dtype)
+    position = (action.clamp(-1.0, 1.0) + 1.0) / 2.0 * (grid - 1)
+    low = position.detach().floor().clamp(torch.zeros(2), grid - 2).long()
+    frac = position - low
+    rows = torch.arange(len(regret))
+
+    def at(dv: int, dw: int) -> torch.Tensor:
+        return regret[rows, low[:, 0] + dv, low[:, 1] + dw]
+
+    fv, fw = frac[:, 0], frac[:, 1]
+    return ((1 - fv) * ((1 - fw) * at(0, 0) + fw * at(0, 1))
+            + fv * ((1 - fw) * at(1, 0) + fw * at(1, 1)))
 
 
 class Distiller:
@@ -234,8 +276,15 @@ class Distiller:
         self.optimizer = torch.optim.Adam(groups, lr=config.lr)
         san = self.agent.encoder.san
         self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m,
-                            profiles=san is not None and san.config.depth_bins > 0)
+                            profiles=san is not None and san.config.depth_bins > 0,
+                            regret_grid=self._regret_grid() if config.regret_weight else None)
         self.best = -1.0
+
+    def _regret_grid(self) -> tuple[int, int]:
+        shapes = {(t.config.v_samples, t.config.w_samples) for t in self.teachers.values()}
+        if len(shapes) != 1:
+            raise ValueError(f"the regret loss needs one candidate grid for every scenario's teacher, got {shapes}")
+        return shapes.pop()
 
     def beta(self, round_index: int) -> float:
         schedule = self.config.beta_schedule
@@ -253,8 +302,11 @@ class Distiller:
             teacher.reset()
             use_teacher = self.rng.random() < beta  # per-episode mixture keeps each rollout coherent
             while True:
-                label = teacher.act(env.privileged_state())
-                self.data.add(obs, label, self.sample_weight(env))
+                if self.config.regret_weight:
+                    label, regret = teacher.act_with_regret(env.privileged_state())
+                else:
+                    label, regret = teacher.act(env.privileged_state()), None
+                self.data.add(obs, label, self.sample_weight(env), regret)
                 action = label if use_teacher else self.agent.act(obs)
                 obs, _r, terminated, truncated, info = env.step(action)
                 done += 1
@@ -272,13 +324,16 @@ class Distiller:
     def train(self, updates: int) -> float:
         losses = []
         for _ in range(updates):
-            obs, label, weight = self.data.sample(self.rng, self.config.batch_size)
-            tensors = obs_to_tensors(obs)
-            predicted = self.agent.actor(self.agent.encoder(tensors))
-            target = self.scaler.to_normalised(torch.as_tensor(label))
-            weight_t = torch.as_tensor(weight)
+            batch = self.data.sample(self.rng, self.config.batch_size)
+            predicted = self.agent.actor(self.agent.encoder(obs_to_tensors(batch.obs)))
+            target = self.scaler.to_normalised(torch.as_tensor(batch.label))
+            per_sample = ((predicted - target) ** 2).mean(dim=-1)
+            if batch.regret is not None:
+                per_sample = per_sample + self.config.regret_weight * interpolate_regret(
+                    torch.as_tensor(batch.regret), predicted)
+            weight_t = torch.as_tensor(batch.weight)
             # Mean over the batch's weight, so near_weight = 1 is plain MSE and the step size does not grow.
-            loss = ((predicted - target) ** 2).mean(dim=-1).mul(weight_t).sum() / weight_t.sum()
+            loss = per_sample.mul(weight_t).sum() / weight_t.sum()
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()

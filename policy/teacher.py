@@ -102,6 +102,23 @@ class PrivilegedTeacher:
         return np.stack([x + dx, y + dy], -1)
 
     def act(self, state: dict[str, np.ndarray]) -> np.ndarray:
+        return self.act_with_regret(state)[0]
+
+    def act_with_regret(self, state: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(v, w) and every candidate's regret against it, shaped (v_samples, w_samples) over the grid.
+
+        Call once per control tick, as `act` (the FOV memory's clock advances). The regret grid tells a
+        student how much worse each other command is, not only which one is best: where the student cannot
+        tell two good ways round apart, a loss on it prefers a command that is good under both (slower, or
+        one side) to their average, which regression onto the labels alone drives into the obstacle.
+        """
+        score, min_gap = self._score(state)
+        regret = candidate_regret(score, min_gap, self.config.safety_gap_m)
+        pick = int(np.argmin(regret))  # the first of the best, as argmax of the score
+        return self.candidates[pick].astype(np.float32), regret.reshape(self.config.v_samples, self.config.w_samples)
+
+    def _score(self, state: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Every candidate's planner score (higher is better) and its rollout's smallest gap to anything."""
         cfg = self.config
         pose = state["robot_pose"]
         target = state["target_xy"]
@@ -142,5 +159,21 @@ class PrivilegedTeacher:
         if cfg.turn_consistency_weight:
             w_now = float(state["robot_twist"][-1])  # (v, lateral, w)
             score = score - cfg.turn_consistency_weight * np.abs(self.candidates[:, 1] - w_now) / (2 * W_MAX_RADPS)
-        score = np.where(min_gap < cfg.safety_gap_m, -1e6 + min_gap, score)
-        return self.candidates[int(np.argmax(score))].astype(np.float32)
+        return score, min_gap
+
+
+REJECT_REGRET = 0.5
+"""Regret of a command that breaks the safety gap, on top of the worst command that keeps it."""
+REJECT_REGRET_PER_M = 2.0
+"""And per metre it comes closer than the gap (capped at 1 m), so nearer misses cost more."""
+
+
+def candidate_regret(score: np.ndarray, min_gap: np.ndarray, safety_gap_m: float) -> np.ndarray:
+    """Regret of each candidate against the teacher's pick: 0 for the pick, score differences among the commands
+    that keep the safety gap, and more than any of those for every command that breaks it."""
+    valid = min_gap >= safety_gap_m
+    if not valid.any():  # the pick is the command that comes least close
+        return REJECT_REGRET_PER_M * np.minimum(min_gap.max() - min_gap, 1.0)
+    best, worst = score[valid].max(), score[valid].min()
+    deficit = np.clip(safety_gap_m - min_gap, 0.0, 1.0)
+    return np.where(valid, best - score, best - worst + REJECT_REGRET + REJECT_REGRET_PER_M * deficit)

@@ -82,7 +82,7 @@ def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_awar
         assert fast["params"] == [resumed.agent.encoder.san.embed_profile.weight]
         assert fast["lr"] == pytest.approx(config.lr * config.profile_lr_scale)
         resumed.collect(40, beta=0.0)
-        obs, _label, _weight = resumed.data.sample(np.random.default_rng(0), 8)
+        obs = resumed.data.sample(np.random.default_rng(0), 8).obs
         assert obs["depth_history"].shape == (8, 20, 16) and 0.0 < obs["depth_history"].max() <= 1.0
         assert resumed.train(2) > 0.0
 
@@ -114,7 +114,7 @@ def test_samples_beside_an_obstacle_weigh_more_and_weight_one_is_plain_mse(tmp_p
     # With every weight 1 the weighted loss is the mean squared error.
     distiller.data.arrays["weight"][:] = 1.0
     state = distiller.rng.bit_generator.state
-    obs, label, _ = distiller.data.sample(distiller.rng, 32)
+    obs, label, _, _ = distiller.data.sample(distiller.rng, 32)
     with torch.no_grad():
         expected = F.mse_loss(distiller.agent.actor(distiller.agent.encoder(obs_to_tensors(obs))),
                               distiller.scaler.to_normalised(torch.as_tensor(label))).item()
@@ -180,3 +180,51 @@ def test_bad_teacher_settings_are_refused_with_a_message(tmp_path, argv, message
     proc = subprocess.run([sys.executable, "-m", "robot.cli", *argv, *(["--run-dir", str(tmp_path / "run")]
                            if argv[0] == "distill" else [])], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_regret_is_zero_at_the_teachers_pick_and_largest_where_the_gap_breaks() -> None:
+    from policy.teacher import REJECT_REGRET
+
+    teacher = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(safety_gap_m=0.2))
+    scene = state([[0.9, 0.0]], [[0.0, 0.0]])  # standing right in the way
+    action, regret = teacher.act_with_regret(scene)
+    np.testing.assert_array_equal(action, PrivilegedTeacher(RADIUS, FAR_WALL, teacher.config).act(scene))
+    flat = regret.reshape(-1)
+    pick = np.flatnonzero(np.all(teacher.candidates == action, axis=1))[0]
+    assert regret.shape == (6, 13) and flat[pick] == 0.0 and flat.min() == 0.0
+    straight_on = np.flatnonzero((teacher.candidates[:, 0] == teacher.candidates[:, 0].max())
+                                 & (teacher.candidates[:, 1] == 0.0))[0]
+    kept = flat < REJECT_REGRET
+    assert not kept[straight_on] and kept.any(), "full speed at the cylinder breaks the gap; something keeps it"
+    assert flat[~kept].min() > flat[kept].max() + REJECT_REGRET - 1e-9
+
+
+def test_interpolated_regret_matches_the_grid_and_its_gradient_points_downhill() -> None:
+    from policy.distill import interpolate_regret
+
+    grid = torch.arange(6 * 13, dtype=torch.float32).reshape(1, 6, 13).repeat(3, 1, 1)
+    v = torch.linspace(-1, 1, 6)
+    w = torch.linspace(-1, 1, 13)
+    corners = torch.tensor([[v[2], w[5]], [v[5], w[12]], [v[0], w[0]]])
+    np.testing.assert_allclose(interpolate_regret(grid, corners).numpy(), [2 * 13 + 5, 5 * 13 + 12, 0.0], atol=1e-4)
+    halfway = torch.tensor([[(v[1] + v[2]) / 2, w[3]]])
+    assert interpolate_regret(grid[:1], halfway).item() == pytest.approx((13 + 3 + 26 + 3) / 2, abs=1e-4)
+    action = torch.tensor([[0.1, 0.05]], requires_grad=True)
+    interpolate_regret(grid[:1], action).sum().backward()
+    assert (action.grad > 0).all(), "regret grows with v and w on this grid, so the gradient does too"
+
+
+def test_distill_with_regret_weight_keeps_the_grids_and_adds_their_loss(tmp_path) -> None:
+    config = DistillConfig(scenarios=("dynamic8",), rounds=1, steps_per_round=60, updates_per_round=1,
+                           batch_size=16, capacity=500, eval_episodes=1, num_threads=1, regret_weight=1.0)
+    distiller = Distiller(config, tmp_path)
+    distiller.collect(60, beta=0.0)
+    grids = distiller.data.arrays["regret"][: distiller.data.size]
+    assert grids.shape[1:] == (6, 13) and (grids.min(axis=(1, 2)) == 0).all() and grids.max() > 0
+    state = distiller.rng.bit_generator.state
+    distiller.optimizer.param_groups[0]["lr"] = 0.0
+    with_regret = distiller.train(1)
+    distiller.rng.bit_generator.state = state
+    distiller.config = dataclasses.replace(config, regret_weight=0.0)
+    assert with_regret > distiller.train(1), "the student's command has some regret"
+    assert "regret" not in Distiller(dataclasses.replace(config, regret_weight=0.0), tmp_path / "b").data.arrays
