@@ -27,7 +27,7 @@ from policy.checkpoint import save_policy
 from policy.networks import ActionScaler, obs_to_tensors
 from policy.replay_buffer import dequantise_depth, quantise_depth
 from policy.teacher import PrivilegedTeacher, TeacherConfig
-from sim.observation import PROFILE_BINS
+from sim.observation import PROFILE_BINS, TARGET_MEMORY_FEATURES
 
 DEFAULT_MIX = ("dynamic12", "dynamic8", "dynamic4", "static4", "crossing8", "crossing12", "room_static",
                "room_crossing", "room_toward")
@@ -67,6 +67,9 @@ class DistillConfig:
     ego_sectors: int = 0
     """Directions of the egocentric memory (`policy.ego_memory`; implies the depth memory); with `init_from`
     a student without it is grown into one with it."""
+    target_memory: bool = False
+    """The student also reads where the target was last seen (`sim.observation.TargetMemory`); with
+    `init_from` a student without it is grown into one with it (implies the depth memory)."""
     near_weight: float = 1.0
     """Weight of the samples taken within `near_gap_m` of an obstacle in the behaviour-cloning loss (1: all
     alike). The student's collisions come from the few states beside an obstacle, a small share of a
@@ -117,20 +120,22 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
 
-def grow_depth_memory(agent, ego_sectors: int = 0):
+def grow_depth_memory(agent, ego_sectors: int = 0, target_memory: bool = False):
     """A copy of a san-td3 `agent` whose SAN also reads depth profiles, acting exactly as `agent` does.
 
     Every weight is copied; the SAN's profile embedding starts at zero, so the new inputs start with no
     effect and distillation teaches them what to mean (`profile_lr_scale` times faster than the rest). With
     `ego_sectors` the SAN also gets the egocentric memory's branch (`policy.ego_memory`), its output layer at
-    zero for the same reason. A student that has the profiles already gets only what it lacks.
+    zero for the same reason; with `target_memory` the target memory's branch, likewise. A student that has
+    the profiles already gets only what it lacks.
     """
     from policy.checkpoint import build_agent
 
     state = agent.state_dict()
     config = dict(state["config"])
     network = dict(config["network"])
-    network["san"] = {**network["san"], "depth_bins": PROFILE_BINS, "ego_sectors": ego_sectors}
+    network["san"] = {**network["san"], "depth_bins": PROFILE_BINS, "ego_sectors": ego_sectors,
+                      "target_memory": target_memory or network["san"].get("target_memory", False)}
     config["network"] = network
     grown = build_agent("san-td3", config)
     encoder = {k: v.clone() for k, v in agent.encoder.state_dict().items()}
@@ -144,7 +149,7 @@ def grow_depth_memory(agent, ego_sectors: int = 0):
     return grown
 
 
-GROWN_AT_ZERO = ("san.embed_profile.weight", "san.ego_out.weight")
+GROWN_AT_ZERO = ("san.embed_profile.weight", "san.ego_out.weight", "san.memory_out.weight")
 """The grown layers whose output reaches the rest of the network: at zero the grown student acts as before."""
 
 
@@ -174,6 +179,7 @@ class Dataset:
             "history_mask": np.zeros((n, 20), np.float32),
             "label": np.zeros((n, 2), np.float32),
             "weight": np.ones(n, np.float32),
+            "target_memory": np.zeros((n, TARGET_MEMORY_FEATURES), np.float32),
         }
         if self.profiles:
             self.arrays["depth_history"] = np.zeros((n, 20, PROFILE_BINS), np.uint8)
@@ -187,7 +193,7 @@ class Dataset:
         if self.regret_grid is not None:
             self.arrays["regret"][i] = regret
         self.arrays["depth"][i] = quantise_depth(obs["depth"], self.depth_max_m)
-        for key in ("target", "target_history", "action_history", "history_mask"):
+        for key in ("target", "target_history", "action_history", "history_mask", "target_memory"):
             self.arrays[key][i] = obs[key]
         if self.profiles:
             self.arrays["depth_history"][i] = np.rint(obs["depth_history"] * 255.0)  # 1/255 of 3 m: 12 mm
@@ -198,7 +204,8 @@ class Dataset:
     def sample(self, rng: np.random.Generator, batch: int) -> Batch:
         """`batch` samples drawn uniformly."""
         idx = rng.integers(0, self.size, batch)
-        obs = {k: self.arrays[k][idx] for k in ("target", "target_history", "action_history", "history_mask")}
+        obs = {k: self.arrays[k][idx]
+               for k in ("target", "target_history", "action_history", "history_mask", "target_memory")}
         obs["depth"] = dequantise_depth(self.arrays["depth"][idx], self.depth_max_m)
         if self.profiles:
             obs["depth_history"] = self.arrays["depth_history"][idx].astype(np.float32) / 255.0
@@ -257,15 +264,20 @@ class Distiller:
 
             _algo, self.agent = load_agent(config.init_from)
             san_config = self.agent.encoder.san.config
-            if (config.depth_memory and san_config.depth_bins == 0) or config.ego_sectors > san_config.ego_sectors:
+            if ((config.depth_memory and san_config.depth_bins == 0) or config.ego_sectors > san_config.ego_sectors
+                    or (config.target_memory and not san_config.target_memory)):
                 before = {name for name, _ in self.agent.encoder.named_parameters()}
-                self.agent = grow_depth_memory(self.agent, max(config.ego_sectors, san_config.ego_sectors))
+                self.agent = grow_depth_memory(self.agent, max(config.ego_sectors, san_config.ego_sectors),
+                                               config.target_memory)
                 grown = {name for name, _ in self.agent.encoder.named_parameters()} - before
         else:
             train_config = TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn,
-                                       depth_memory=config.depth_memory or config.ego_sectors > 0,
+                                       depth_memory=config.depth_memory or config.ego_sectors > 0
+                                       or config.target_memory,
                                        ego_sectors=config.ego_sectors)
             self.agent = make_agent(train_config, first.spec_obs)
+            if config.target_memory:  # TD3 training does not carry it yet, so it is grown on here
+                self.agent = grow_depth_memory(self.agent, config.ego_sectors, target_memory=True)
         self.scaler = ActionScaler()
         # Only a grown student's profile embedding learns faster: one trained with it from the start does not
         # lag behind the rest.

@@ -19,7 +19,8 @@ from policy.networks import OBS_KEYS, ActionScaler
 from policy.san import attention_to_history
 
 INPUT_NAMES = list(OBS_KEYS[:5])
-"""The paper network's inputs; a network with a depth memory also takes `depth_history` (`input_names`)."""
+"""The paper network's inputs; a network with a depth memory also takes `depth_history`, one with a target
+memory `target_memory` (`input_names`)."""
 OUTPUT_NAME = "action"
 ATTENTION_NAME = "attention"
 
@@ -29,17 +30,26 @@ def has_depth_memory(agent) -> bool:
     return san is not None and san.config.depth_bins > 0
 
 
+def has_target_memory(agent) -> bool:
+    san = agent.encoder.san
+    return san is not None and san.config.target_memory
+
+
 def input_names(agent) -> list[str]:
     """The observation arrays `agent`'s exported actor takes, in order."""
-    return [*INPUT_NAMES, "depth_history"] if has_depth_memory(agent) else list(INPUT_NAMES)
+    return [*INPUT_NAMES, *(["depth_history"] if has_depth_memory(agent) else []),
+            *(["target_memory"] if has_target_memory(agent) else [])]
 
 
 class ExportedActor(nn.Module):
     """Observation tensors in, raw action out (and, `with_attention`, the SAN's attention per history row, as
     `TD3Agent.act(..., return_attention=True)` gives it to the dashboard); what runs on the robot."""
 
-    def __init__(self, encoder: nn.Module, actor: nn.Module, with_attention: bool = False) -> None:
+    def __init__(self, encoder: nn.Module, actor: nn.Module, with_attention: bool = False,
+                 names: list[str] | None = None) -> None:
         super().__init__()
+        self.names = names or list(INPUT_NAMES)
+        """The inputs' names in order (`input_names`)."""
         self.encoder = encoder
         self.actor = actor
         self.with_attention = with_attention
@@ -47,14 +57,13 @@ class ExportedActor(nn.Module):
         self.register_buffer("centre", torch.as_tensor(scaler.centre, dtype=torch.float32))
         self.register_buffer("half_range", torch.as_tensor(scaler.half_range, dtype=torch.float32))
 
-    def forward(self, depth, target, target_history, action_history, history_mask, depth_history=None):
-        obs = {"depth": depth, "target": target, "target_history": target_history,
-               "action_history": action_history, "history_mask": history_mask, "depth_history": depth_history}
+    def forward(self, *inputs: torch.Tensor):
+        obs = dict(zip(self.names, inputs, strict=True))
         features, weights = self.encoder(obs, return_attention=True)
         action = self.centre + self.actor(features).clamp(-1.0, 1.0) * self.half_range
         if not self.with_attention:
             return action
-        return action, attention_to_history(weights, history_mask)
+        return action, attention_to_history(weights, obs["history_mask"])
 
 
 def example_inputs(agent, batch: int = 1) -> tuple[torch.Tensor, ...]:
@@ -73,6 +82,8 @@ def example_inputs(agent, batch: int = 1) -> tuple[torch.Tensor, ...]:
     )
     if has_depth_memory(agent):
         inputs += (torch.rand(batch, n, cfg.san.depth_bins, generator=generator),)
+    if has_target_memory(agent):
+        inputs += (torch.rand(batch, 4, generator=generator) * 2 - 1,)
     return inputs
 
 
@@ -81,7 +92,7 @@ def actor_onnx(algo: str, agent, out: str | Path | io.BytesIO, with_attention: b
     if algo not in ("san-td3", "td3"):
         raise CheckpointError(f"export supports san-td3 and td3 actors, not {algo}")
     with_attention = with_attention and agent.encoder.san is not None
-    model = ExportedActor(agent.encoder, agent.actor, with_attention).eval()
+    model = ExportedActor(agent.encoder, agent.actor, with_attention, input_names(agent)).eval()
     outputs = [OUTPUT_NAME, ATTENTION_NAME] if with_attention else [OUTPUT_NAME]
     names = input_names(agent)
     dynamic = {name: {0: "batch"} for name in [*names, *outputs]}
@@ -111,7 +122,7 @@ def compare_with_torch(policy_path: str | Path, onnx_path: str | Path, batch: in
     import onnxruntime as ort
 
     _algo, agent = load_agent(policy_path)
-    model = ExportedActor(agent.encoder, agent.actor).eval()
+    model = ExportedActor(agent.encoder, agent.actor, names=input_names(agent)).eval()
     inputs = example_inputs(agent, batch)
     with torch.no_grad():
         expected = model(*inputs).numpy()

@@ -27,7 +27,7 @@ from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
 from sim.observation import HISTORY_LEN, TARGET_DEPTH, TARGET_FEATURES, ObservationSpec
 
 ACTION_DIM = 2
-OBS_KEYS = ("depth", "target", "target_history", "action_history", "history_mask", "depth_history")
+OBS_KEYS = ("depth", "target", "target_history", "action_history", "history_mask", "depth_history", "target_memory")
 
 
 @dataclass(frozen=True)
@@ -135,6 +135,7 @@ class Encoder(nn.Module):
                 obs["history_mask"].float(),
                 return_attention=return_attention,
                 depth_history=obs["depth_history"].float() if self.san.config.depth_bins else None,
+                target_memory=obs["target_memory"].float() if self.san.config.target_memory else None,
             )
             if return_attention:
                 san_out, attention = san_out

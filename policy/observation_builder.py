@@ -24,6 +24,7 @@ import numpy as np
 from policy.cnn import min_pool_depth
 from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
 from sim.observation import (
+    DETECTOR_HFOV_DEG,
     HIST_U,
     HIST_V,
     HIST_VISIBLE,
@@ -32,6 +33,7 @@ from sim.observation import (
     TARGET_FEATURES,
     TARGET_HISTORY_FEATURES,
     ObservationSpec,
+    TargetMemory,
     depth_profile,
 )
 
@@ -82,7 +84,7 @@ class ObservationBuilder:
     next tick's reading. `reset()` at an episode start.
     """
 
-    def __init__(self, history_len: int = HISTORY_LEN) -> None:
+    def __init__(self, history_len: int = HISTORY_LEN, detector_hfov_deg: float = DETECTOR_HFOV_DEG) -> None:
         if history_len < 1:
             raise ValueError(f"history_len must be >= 1, got {history_len}")
         self.history_len = history_len
@@ -90,6 +92,7 @@ class ObservationBuilder:
         self._action_history = np.zeros((history_len, 2), np.float32)
         self._mask = np.zeros(history_len, np.float32)
         self._depth_history = np.zeros((history_len, PROFILE_BINS), np.float32)
+        self._target_memory = TargetMemory(detector_hfov_deg)
         self._pending_action = np.zeros(2, np.float32)
         self.steps = 0
         """Readings pushed since the last reset."""
@@ -100,6 +103,7 @@ class ObservationBuilder:
         self._action_history[:] = 0.0
         self._mask[:] = 0.0
         self._depth_history[:] = 0.0
+        self._target_memory.reset()
         self._pending_action[:] = 0.0
         self.steps = 0
 
@@ -116,6 +120,7 @@ class ObservationBuilder:
         self._action_history[-1] = action
         self._mask[-1] = 1.0
         self._depth_history[-1] = 0.0 if depth is None else depth_profile(depth)
+        self._target_memory.update(action, reading.visible, reading.u, reading.depth_m)
         self.steps += 1
 
     def record_action(self, action: np.ndarray) -> np.ndarray:
@@ -137,6 +142,7 @@ class ObservationBuilder:
             "action_history": self._action_history.copy(),
             "history_mask": self._mask.copy(),
             "depth_history": self._depth_history.copy(),
+            "target_memory": self._target_memory.features(),
         }
 
 

@@ -36,7 +36,7 @@ from torch import nn
 
 from policy.ego_memory import EGO_STEPS, egocentric_memory, sector_bearings
 from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
-from sim.observation import HISTORY_LEN, TARGET_HISTORY_FEATURES
+from sim.observation import HISTORY_LEN, TARGET_HISTORY_FEATURES, TARGET_MEMORY_FEATURES
 
 SAN_OUT_FEATURES = 128
 """The paper's SAN feature size (paper 3.3, 4.1)."""
@@ -66,6 +66,9 @@ class SanConfig:
     0: none. Needs `depth_bins`."""
     ego_steps: int = EGO_STEPS
     ego_hidden: int = 64
+    target_memory: bool = False
+    """Also read `obs["target_memory"]` (`sim.observation.TargetMemory`: where the target was last seen, in
+    the present frame), through a branch added to the output like the egocentric memory's."""
 
     def __post_init__(self) -> None:
         if self.ego_sectors and not self.depth_bins:
@@ -122,6 +125,11 @@ class SelfAttentionNetwork(nn.Module):
         self.ego_out = nn.Linear(config.ego_hidden, config.out_features, bias=False) if config.ego_sectors else None
         if config.ego_sectors:
             self.register_buffer("ego_tan_bearing", sector_bearings(config.depth_bins), persistent=False)
+        # The target memory's branch, built the same way (its output layer grows from zero).
+        self.memory_embed = (nn.Sequential(nn.Linear(TARGET_MEMORY_FEATURES, config.ego_hidden), nn.ReLU())
+                             if config.target_memory else None)
+        self.memory_out = (nn.Linear(config.ego_hidden, config.out_features, bias=False)
+                           if config.target_memory else None)
 
     def forward(
         self,
@@ -130,9 +138,10 @@ class SelfAttentionNetwork(nn.Module):
         history_mask: torch.Tensor,
         return_attention: bool = False,
         depth_history: torch.Tensor | None = None,
+        target_memory: torch.Tensor | None = None,
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """(B, T, 3) target rows, (B, T, 2) raw actions, (B, T) mask [, (B, T, depth_bins) profiles]
-        -> (B, 128) [, (B, heads, T, T)]."""
+        [, (B, 4) target memory] -> (B, 128) [, (B, heads, T, T)]."""
         batch, length, _ = target_history.shape
         heads = self.config.heads
         dim = self.config.model_dim
@@ -162,6 +171,10 @@ class SelfAttentionNetwork(nn.Module):
             ego = egocentric_memory(depth_history, action_history, valid, self.config.ego_sectors,
                                     self.config.ego_steps, self.ego_tan_bearing)
             features = features + self.ego_out(self.ego_embed(ego))
+        if self.memory_embed is not None:
+            if target_memory is None:
+                raise ValueError("this SAN has a target memory: the observation needs 'target_memory'")
+            features = features + self.memory_out(self.memory_embed(target_memory))
         if return_attention:
             return features, weights.view(batch, heads, length, length)
         return features

@@ -364,6 +364,7 @@ def distill(
     beta: Annotated[str | None, typer.Option(help="Teacher share per round, comma-separated (default 1,.5,.3,.2,.1).")] = None,
     depth_memory: Annotated[bool, typer.Option(help="The student's SAN also reads each step's depth profile (grown from --init-from).")] = False,
     ego_memory: Annotated[bool, typer.Option(help="The student's SAN also reads an egocentric map of the last 1.5 s built from the profiles and its actions (implies --depth-memory).")] = False,
+    target_memory: Annotated[bool, typer.Option(help="The student also reads where the target was last seen, carried by its actions (implies --depth-memory).")] = False,
     lr: Annotated[float, typer.Option(help="Adam learning rate of the student.")] = 3e-4,
     near_weight: Annotated[float, typer.Option(help="Loss weight of samples within 0.5 m of an obstacle (1: all alike).")] = 1.0,
     regret_weight: Annotated[float, typer.Option(help="Weight of the teacher's regret of the student's command in the loss (0: off).")] = 0.0,
@@ -378,7 +379,8 @@ def distill(
         cfg = DistillConfig(rounds=rounds, steps_per_round=steps_per_round, updates_per_round=updates_per_round,
                             hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
                             full_teacher_for_crossing=full_teacher_for_crossing, teacher_gap_m=teacher_gap,
-                            teacher_memory_s=teacher_memory, init_from=str(init_from) if init_from else None, depth_memory=depth_memory or ego_memory,
+                            teacher_memory_s=teacher_memory, init_from=str(init_from) if init_from else None,
+                            depth_memory=depth_memory or ego_memory or target_memory, target_memory=target_memory,
                             ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr, near_weight=near_weight, regret_weight=regret_weight,
                             eval_episodes=eval_episodes, **extra)
     except ValueError as exc:

@@ -45,6 +45,7 @@ from sim.observation import (
     TARGET_FEATURES,
     TARGET_HISTORY_FEATURES,
     ObservationSpec,
+    TargetMemory,
     action_space,
     depth_profile,
     observation_space,
@@ -137,6 +138,7 @@ class CrowdNavEnv(gym.Env):
         self._action_history = np.zeros((n, 2), np.float32)
         self._mask = np.zeros(n, np.float32)
         self._depth_history = np.zeros((n, PROFILE_BINS), np.float32)
+        self._target_memory = TargetMemory(DETECTOR_CAMERA.hfov_deg)
         self._motion: ObstacleMotion | None = None
         self._stats = EpisodeStats()
         self._outcome: Outcome | None = None
@@ -162,6 +164,7 @@ class CrowdNavEnv(gym.Env):
         self._action_history[:] = 0.0
         self._mask[:] = 0.0
         self._depth_history[:] = 0.0
+        self._target_memory.reset()
         self._outcome = None
         self._pending = None
         gaps = self.world.gaps()
@@ -282,6 +285,7 @@ class CrowdNavEnv(gym.Env):
         self._action_history[-1] = action
         self._mask[-1] = 1.0
         self._depth_history[-1] = depth_profile(depth)
+        self._target_memory.update(action, detection.detected, detection.u, detection.depth_m)
 
     def _observation(self, depth: np.ndarray, detection: EmulatedDetection) -> dict[str, np.ndarray]:
         target = np.zeros(TARGET_FEATURES, np.float32)
@@ -303,6 +307,7 @@ class CrowdNavEnv(gym.Env):
             "action_history": self._action_history.copy(),
             "history_mask": self._mask.copy(),
             "depth_history": self._depth_history.copy(),
+            "target_memory": self._target_memory.features(),
         }
 
     def _integrate_odometry(self) -> None:

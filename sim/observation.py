@@ -7,12 +7,14 @@ and the detector, so a policy trained in `sim` runs unchanged.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 
-from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
+from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S, V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
+from sim.layout import TARGET_BASE_RADIUS_M
 
 HISTORY_LEN = 20
 """The SAN looks at the last 20 target positions and the last 20 actions (paper 3.3)."""
@@ -52,6 +54,8 @@ def observation_space(spec: ObservationSpec) -> gym.spaces.Dict:
     - history_mask: 1 for history rows that happened in this episode, 0 for padding at its start.
     - depth_history: the last `history_len` depth profiles (`depth_profile`), oldest first; only networks
       built with a depth memory read it.
+    - target_memory: where the target was last seen, in the present robot frame (`TargetMemory.features`);
+      only networks built with a target memory read it.
     """
     n = spec.history_len
     return gym.spaces.Dict(
@@ -74,6 +78,9 @@ def observation_space(spec: ObservationSpec) -> gym.spaces.Dict:
             ),
             "history_mask": gym.spaces.Box(0.0, 1.0, (n,), np.float32),
             "depth_history": gym.spaces.Box(0.0, 1.0, (n, PROFILE_BINS), np.float32),
+            "target_memory": gym.spaces.Box(np.array([0, -TARGET_MEMORY_BOUND, -TARGET_MEMORY_BOUND, 0], np.float32),
+                                            np.array([1, TARGET_MEMORY_BOUND, TARGET_MEMORY_BOUND, 1], np.float32),
+                                            dtype=np.float32),
         }
     )
 
@@ -105,3 +112,66 @@ def action_space() -> gym.spaces.Box:
         np.array([V_MAX_MPS, W_MAX_RADPS], np.float32),
         dtype=np.float32,
     )
+
+
+# obs["target_memory"] (ours): where the target was last seen, carried into the present robot frame.
+TARGET_MEMORY_FEATURES = 4
+TARGET_MEMORY_SCALE_M = 5.0
+"""Positions enter the features divided by this (the arenas are 5 to 9.5 m across)."""
+TARGET_MEMORY_BOUND = 8.0
+"""Feature bound of the positions (40 m: more than 30 s at full speed from the far corner of a room)."""
+DETECTOR_HFOV_DEG = 69.4
+"""Horizontal field of view of the image the detector's u is measured in (the D435 colour stream, as the
+sim's `DETECTOR_CAMERA`)."""
+TARGET_MEMORY_AGE_S = 10.0
+"""Ages enter as a fraction of this, capped at 1."""
+
+
+class TargetMemory:
+    """Where the target stands in the robot's present frame, from its last sighting and the robot's own actions.
+
+    The SAN's histories span 2 s. A student that lost the target for longer (34 % of the shipped student's
+    dynamic12 steps, where its disagreement with the teacher is 6 times that of steps with the target in view,
+    in a throw-away analysis) no longer knew where it was, while the teacher always does. The target stands
+    still, so its last sighting, carried by dead reckoning over the commands since, says where it is now,
+    as well as the commands say where the robot went. The env and the robot's `ObservationBuilder` run this
+    same code. `update` takes the action applied before this frame, as the histories pair them.
+    """
+
+    def __init__(self, hfov_deg: float = DETECTOR_HFOV_DEG) -> None:
+        self.tan_half_fov = math.tan(math.radians(hfov_deg) / 2.0)
+        self.reset()
+
+    def reset(self) -> None:
+        self.known = False
+        self.xy = np.zeros(2)  # robot frame: x forward, y left, metres
+        self.age_s = 0.0
+
+    def update(self, action: np.ndarray, visible: bool, u: float, depth_m: float | None,
+               period_s: float = CONTROL_PERIOD_S) -> None:
+        """Carry the point through one period of `action` (exact unicycle arc), then take a sighting with depth."""
+        if self.known:
+            v, w = float(action[0]), float(action[1])
+            turn = w * period_s
+            # The robot's displacement in its old frame, along the chord of its arc.
+            chord = v * period_s if abs(turn) < 1e-9 else 2.0 * v / w * math.sin(turn / 2.0)
+            moved = np.array([chord * math.cos(turn / 2.0), chord * math.sin(turn / 2.0)])
+            c, s = math.cos(turn), math.sin(turn)
+            rel = self.xy - moved
+            self.xy = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
+            self.age_s += period_s
+        if visible and depth_m is not None and depth_m > 0.0:
+            lateral = -u * self.tan_half_fov * depth_m  # image u grows to the right; y is to the left
+            centre = np.array([depth_m, lateral])
+            # Depth is read on the cone's near face; its centre is a base radius further along the ray.
+            centre = centre + TARGET_BASE_RADIUS_M * centre / max(float(np.hypot(*centre)), 1e-6)
+            self.xy = centre + np.array([CAMERA_FORWARD_M, 0.0])
+            self.known = True
+            self.age_s = 0.0
+
+    def features(self) -> np.ndarray:
+        """[known, x / 5 m, y / 5 m, age / 10 s capped at 1], all zeros until the target was first seen."""
+        if not self.known:
+            return np.zeros(TARGET_MEMORY_FEATURES, np.float32)
+        x, y = np.clip(self.xy / TARGET_MEMORY_SCALE_M, -TARGET_MEMORY_BOUND, TARGET_MEMORY_BOUND)
+        return np.array([1.0, x, y, min(self.age_s / TARGET_MEMORY_AGE_S, 1.0)], np.float32)

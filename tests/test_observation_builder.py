@@ -16,7 +16,7 @@ from sim.d435 import D435Config
 from sim.env import CrowdNavEnv
 from sim.observation import HISTORY_LEN, PROFILE_BINS, PROFILE_MAX_M, ObservationSpec, depth_profile
 
-HISTORY_KEYS = ("target", "target_history", "action_history", "history_mask", "depth_history")
+HISTORY_KEYS = ("target", "target_history", "action_history", "history_mask", "depth_history", "target_memory")
 
 
 def reading_of(env: CrowdNavEnv) -> TargetReading:

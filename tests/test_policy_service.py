@@ -239,15 +239,24 @@ def test_policy_option_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> 
     assert PolicyServiceNode({"policy": "auto"}).settings.policy == "auto"
 
 
-@pytest.mark.parametrize(("depth_memory", "ego_sectors"), [(False, 0), (True, 0), (True, 36)])
-def test_learned_policy_gives_attention(tmp_path: Path, frames: Frames, depth_memory: bool, ego_sectors: int) -> None:
+@pytest.mark.parametrize(("depth_memory", "ego_sectors", "target_memory"),
+                         [(False, 0, False), (True, 0, False), (True, 36, False), (True, 36, True)])
+def test_learned_policy_gives_attention(tmp_path: Path, frames: Frames, depth_memory: bool, ego_sectors: int,
+                                        target_memory: bool) -> None:
+    import torch
+
     from policy.checkpoint import save_policy
+    from policy.distill import grow_depth_memory
     from policy.trainer import TrainConfig, make_agent
     from sim.observation import ObservationSpec
 
     path = tmp_path / "random_san_td3.pt"
-    save_policy(path, "san-td3", make_agent(TrainConfig(depth_memory=depth_memory, ego_sectors=ego_sectors),
-                                              ObservationSpec()))
+    agent = make_agent(TrainConfig(depth_memory=depth_memory, ego_sectors=ego_sectors), ObservationSpec())
+    if target_memory:  # with a branch that matters, so both backends must feed the builder's memory alike
+        agent = grow_depth_memory(agent, ego_sectors, target_memory=True)
+        with torch.no_grad():
+            agent.encoder.san.memory_out.weight.normal_(0.0, 0.3)
+    save_policy(path, "san-td3", agent)
     outputs = {}
     for inference in ("onnxruntime", "torch"):
         runner = load_runner(str(path), inference=inference)
