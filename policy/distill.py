@@ -59,6 +59,8 @@ class DistillConfig:
     """The teacher's safety gap (`TeacherConfig.safety_gap_m`); None: its default."""
     teacher_memory_s: float | None = None
     """How long the FOV-aware teacher remembers an obstacle it saw (`TeacherConfig.memory_s`); None: its default."""
+    teacher_search: bool = False
+    """The teacher searches for a target the robot has not found yet (`TeacherConfig.search_until_found`)."""
     init_from: str | None = None
     """A san-td3 checkpoint to start the student from (continues an earlier distillation)."""
     depth_memory: bool = False
@@ -97,13 +99,14 @@ class DistillConfig:
 
 
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
-                memory_s: float | None = None) -> PrivilegedTeacher:
+                memory_s: float | None = None, search: bool = False) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
     `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
     `full_for_crossing` keeps full information where obstacles cut across the path (crossing motions, or
     fast walkers), whose students lost most to the limited teacher. `safety_gap_m` and `memory_s`, when
-    given, replace the planner's defaults.
+    given, replace the planner's defaults; `search` makes it search for a target the robot has not found
+    yet (`TeacherConfig.search_until_found`).
     """
     obstacles = env.scenario.obstacles
     fast = obstacles.speed_max_mps > 0.5
@@ -117,6 +120,8 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
         config = replace(config, safety_gap_m=safety_gap_m)
     if memory_s is not None:
         config = replace(config, memory_s=memory_s)
+    if search:
+        config = replace(config, search_until_found=True)
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
 
@@ -255,7 +260,7 @@ class Distiller:
         self.rng = np.random.default_rng(config.seed)
         self.envs = {name: CrowdNavEnv(scenario=name) for name in config.scenarios}
         self.teachers = {name: teacher_for(env, config.fov_aware_teacher, config.full_teacher_for_crossing,
-                                           config.teacher_gap_m, config.teacher_memory_s)
+                                           config.teacher_gap_m, config.teacher_memory_s, config.teacher_search)
                          for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
         grown: set[str] = set()

@@ -63,10 +63,10 @@ class TeacherController:
     name = "teacher"
 
     def __init__(self, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
-                 memory_s: float | None = None) -> None:
+                 memory_s: float | None = None, search: bool = False) -> None:
         self.env = None
         self.teacher = None
-        self.settings = (fov_aware, full_for_crossing, safety_gap_m, memory_s)
+        self.settings = (fov_aware, full_for_crossing, safety_gap_m, memory_s, search)
         self.name = "teacher-fov" if fov_aware else "teacher"
 
     def bind(self, env) -> None:
@@ -87,8 +87,8 @@ TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s"}
 
 
 def parse_teacher_spec(spec: str) -> TeacherController:
-    """'teacher' or 'teacher-fov', optionally with ':gap=M,memory=S,crossing=full' (`sanav distill`'s
-    --teacher-gap, --teacher-memory and --full-teacher-for-crossing)."""
+    """'teacher' or 'teacher-fov', optionally with ':gap=M,memory=S,crossing=full,search' (`sanav distill`'s
+    --teacher-gap, --teacher-memory, --full-teacher-for-crossing and --teacher-search)."""
     kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {"fov_aware": kind == "teacher-fov"}
     for item in filter(None, options.split(",")):
@@ -96,12 +96,15 @@ def parse_teacher_spec(spec: str) -> TeacherController:
         if key == "crossing" and value == "full":
             kwargs["full_for_crossing"] = True
             continue
+        if item == "search":
+            kwargs["search"] = True
+            continue
         try:
             number = float(value)
         except ValueError:
             number = float("nan")
         if key not in TEACHER_OPTIONS or not number > 0.0:
-            raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0) or crossing=full")
+            raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0), crossing=full or search")
         kwargs[TEACHER_OPTIONS[key]] = number
     return TeacherController(**kwargs)
 

@@ -46,6 +46,12 @@ class TeacherConfig:
     use_velocity: bool = True
     """False: plan as if obstacles stood still (the berth still grows with look-ahead), as a student that sees
     one depth frame must."""
+    search_until_found: bool = False
+    """Until the robot's detector has found the target (`state["target_found"]`), search as the student must:
+    turn on the spot to the left, still keeping clear of everything, instead of heading for the target it
+    knows. Most episodes start with the target out of view; a teacher that turns the short way to it gives
+    labels the student cannot tell apart, and regression averages left and right into driving on ahead."""
+    search_w_radps: float = 1.2
 
 
 class PrivilegedTeacher:
@@ -147,15 +153,16 @@ class PrivilegedTeacher:
         first = np.where(reached, reach.argmax(axis=1), len(self.times) - 1)
         until_reached = np.arange(len(self.times))[None, :] <= first[:, None]
         min_gap = np.where(until_reached, gap, np.inf).min(axis=1)
+        clearance = cfg.clearance_weight * np.minimum(min_gap, cfg.clearance_cap_m)
+        if cfg.search_until_found and not bool(state.get("target_found", True)):
+            # Searching: turn left at the search rate, as slowly forward as keeps clear.
+            speed, turn = self.candidates[:, 0], self.candidates[:, 1]
+            return clearance - np.abs(turn - cfg.search_w_radps) / (2 * W_MAX_RADPS) - 0.2 * speed / V_MAX_MPS, min_gap
         progress = start_dist - np.where(reached, 0.0, dist_to_target)
         final_heading = pose[2] + self.candidates[:, 1] * self.times[-1]
         bearing = np.arctan2(target[1] - final[:, 1], target[0] - final[:, 0])
         heading_error = np.abs(np.angle(np.exp(1j * (bearing - final_heading))))
-        score = (
-            progress
-            + cfg.clearance_weight * np.minimum(min_gap, cfg.clearance_cap_m)
-            - cfg.heading_weight * heading_error / np.pi
-        )
+        score = progress + clearance - cfg.heading_weight * heading_error / np.pi
         if cfg.turn_consistency_weight:
             w_now = float(state["robot_twist"][-1])  # (v, lateral, w)
             score = score - cfg.turn_consistency_weight * np.abs(self.candidates[:, 1] - w_now) / (2 * W_MAX_RADPS)

@@ -365,6 +365,9 @@ class CrowdNavEnv(gym.Env):
             "target_xy": self.world.target_xy.copy(),
             "obstacle_xy": self.world.obstacle_xy.copy(),
             "obstacle_vel": self._motion.vel.copy() if self._motion is not None else np.zeros((0, 2)),
+            # Whether the robot's detector has seen the target in this episode (what a search-aware teacher
+            # may know; the student reads it from its target memory and history).
+            "target_found": np.array(self._target_memory.known or bool(self._target_history[:, HIST_VISIBLE].any())),
         }
 
 

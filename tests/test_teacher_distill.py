@@ -146,7 +146,8 @@ def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval
     controller = make_controller("teacher-fov:gap=0.2,memory=2.0,crossing=full")
     controller.bind(env)
     assert controller.teacher.config == teacher_for(env, True, True, 0.2, 2.0).config
-    assert make_controller("teacher").settings == (False, False, None, None)
+    assert make_controller("teacher").settings == (False, False, None, None, False)
+    assert make_controller("teacher-fov:search").settings == (True, False, None, None, True)
     for bad in ("teacher-fov:gap=0", "teacher-fov:memory=x", "teacher:speed=1"):
         with pytest.raises(ValueError, match="teacher option"):
             parse_teacher_spec(bad)
@@ -228,3 +229,32 @@ def test_distill_with_regret_weight_keeps_the_grids_and_adds_their_loss(tmp_path
     distiller.config = dataclasses.replace(config, regret_weight=0.0)
     assert with_regret > distiller.train(1), "the student's command has some regret"
     assert "regret" not in Distiller(dataclasses.replace(config, regret_weight=0.0), tmp_path / "b").data.arrays
+
+
+def test_a_searching_teacher_turns_left_until_the_target_is_found() -> None:
+    config = TeacherConfig(fov_deg=69.4, search_until_found=True)
+    scene = {**state([], []), "target_xy": np.array([0.0, -3.0])}  # to the right, out of view
+    searching = PrivilegedTeacher(RADIUS, FAR_WALL, config).act({**scene, "target_found": np.array(False)})
+    assert searching[1] > 1.0 and searching[0] < 0.2, "on the spot, to the left, whichever way the target is"
+    found = PrivilegedTeacher(RADIUS, FAR_WALL, config).act({**scene, "target_found": np.array(True)})
+    assert found[1] < 0.0, "found: the short way round"
+    # Still keeps clear while it searches: a cylinder closing on the spot it turns on makes it move.
+    closing = {**state([[0.55, 0.0]], [[-0.4, 0.0]]), "target_xy": np.array([0.0, -3.0]), "target_found": np.array(False)}
+    dodge = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=69.4, search_until_found=True, use_velocity=True))
+    assert not np.allclose(dodge.act(closing), searching)
+
+
+def test_the_env_says_when_the_robots_detector_has_found_the_target() -> None:
+    from sim.env import CrowdNavEnv
+
+    env = CrowdNavEnv(scenario="dynamic8")
+    for seed in range(20):
+        obs, _ = env.reset(seed=seed)
+        if not obs["target"][0]:
+            break
+    assert not env.privileged_state()["target_found"]
+    for _ in range(60):  # turning on the spot finds it
+        obs, *_ = env.step(np.array([0.0, 1.25], np.float32))
+        if obs["target"][0]:
+            break
+    assert obs["target"][0] and env.privileged_state()["target_found"]
