@@ -130,9 +130,10 @@ TARGET_MEMORY_AGE_S = 10.0
 class TargetMemory:
     """Where the target stands in the robot's present frame, from its last sighting and the robot's own actions.
 
-    The SAN's histories span 2 s. A student that lost the target for longer (34 % of the shipped student's
-    dynamic12 steps, where its disagreement with the teacher is 6 times that of steps with the target in view,
-    in a throw-away analysis) no longer knew where it was, while the teacher always does. The target stands
+    The SAN's histories span 2 s. A student that lost the target for longer no longer knew where it was,
+    while the teacher always does (in a throw-away analysis of an egocentric student, a third of its
+    dynamic12 steps had not seen the target for 2 s, most of them before its first sighting, which the
+    searching teacher answers, `TeacherConfig.search_until_found`). The target stands
     still, so its last sighting, carried by dead reckoning over the commands since, says where it is now,
     as well as the commands say where the robot went. The env and the robot's `ObservationBuilder` run this
     same code. `update` takes the action applied before this frame, as the histories pair them.
