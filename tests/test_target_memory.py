@@ -110,7 +110,8 @@ def test_a_student_grown_a_target_memory_acts_as_before_and_exports(tmp_path) ->
         obs, *_ = env.step(agent.act(obs))
     with torch.no_grad():
         grown.encoder.san.memory_out.weight.normal_(0.0, 0.3)
-    assert not np.allclose(agent.act(obs), grown.act(obs)) or not obs["target_memory"][0]
+    remembered = {**obs, "target_memory": np.float32([1.0, 0.5, -0.2, 0.1])}
+    assert not np.allclose(agent.act(remembered), grown.act(remembered)), "a grown branch reads the memory"
     buffer = io.BytesIO()
     actor_onnx("san-td3", grown, buffer)
     inputs = example_inputs(grown, 3)

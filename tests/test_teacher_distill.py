@@ -100,15 +100,21 @@ def test_fov_aware_teacher_can_keep_full_information_where_obstacles_cross() -> 
     assert teacher_for(brownian, True, full_for_crossing=True).config.fov_deg is not None
 
 
+def collected(run_dir, scenario: str, steps: int, beta: float, **settings) -> Distiller:
+    """A one-round distiller on `scenario` that has collected `steps` steps (teacher share `beta`)."""
+    config = DistillConfig(scenarios=(scenario,), rounds=1, steps_per_round=steps, updates_per_round=1,
+                           capacity=steps + 400, eval_episodes=1, num_threads=1, **settings)
+    distiller = Distiller(config, run_dir)
+    distiller.collect(steps, beta=beta)
+    return distiller
+
+
 def test_samples_beside_an_obstacle_weigh_more_and_weight_one_is_plain_mse(tmp_path) -> None:
     import torch.nn.functional as F
 
     from policy.networks import obs_to_tensors
 
-    config = DistillConfig(scenarios=("dynamic12",), rounds=1, steps_per_round=150, updates_per_round=1,
-                           batch_size=32, capacity=1000, eval_episodes=1, num_threads=1, near_weight=3.0)
-    distiller = Distiller(config, tmp_path)
-    distiller.collect(150, beta=1.0)
+    distiller = collected(tmp_path, "dynamic12", 150, beta=1.0, batch_size=32, near_weight=3.0)
     weights = distiller.data.arrays["weight"][: distiller.data.size]
     assert set(np.unique(weights)) <= {1.0, 3.0} and (weights == 3.0).any() and (weights == 1.0).any()
     # With every weight 1 the weighted loss is the mean squared error.
@@ -216,10 +222,8 @@ def test_interpolated_regret_matches_the_grid_and_its_gradient_points_downhill()
 
 
 def test_distill_with_regret_weight_keeps_the_grids_and_adds_their_loss(tmp_path) -> None:
-    config = DistillConfig(scenarios=("dynamic8",), rounds=1, steps_per_round=60, updates_per_round=1,
-                           batch_size=16, capacity=500, eval_episodes=1, num_threads=1, regret_weight=1.0)
-    distiller = Distiller(config, tmp_path)
-    distiller.collect(60, beta=0.0)
+    distiller = collected(tmp_path, "dynamic8", 60, beta=0.0, batch_size=16, regret_weight=1.0)
+    config = distiller.config
     grids = distiller.data.arrays["regret"][: distiller.data.size]
     assert grids.shape[1:] == (6, 13) and (grids.min(axis=(1, 2)) == 0).all() and grids.max() > 0
     state = distiller.rng.bit_generator.state
