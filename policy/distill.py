@@ -26,7 +26,7 @@ import torch
 from policy.checkpoint import save_policy
 from policy.networks import ActionScaler, obs_to_tensors
 from policy.replay_buffer import dequantise_depth, quantise_depth
-from policy.teacher import PrivilegedTeacher, TeacherConfig
+from policy.teacher import SEARCH_MODES, PrivilegedTeacher, TeacherConfig
 from sim.observation import PROFILE_BINS, TARGET_MEMORY_FEATURES
 
 DEFAULT_MIX = ("dynamic12", "dynamic8", "dynamic4", "static4", "crossing8", "crossing12", "room_static",
@@ -61,6 +61,8 @@ class DistillConfig:
     """How long the FOV-aware teacher remembers an obstacle it saw (`TeacherConfig.memory_s`); None: its default."""
     teacher_search: bool = False
     """The teacher searches for a target the robot has not found yet (`TeacherConfig.search_until_found`)."""
+    teacher_search_mode: str = "spin"
+    """How it searches: `TeacherConfig.search_mode`, or "auto" (`teacher_for`)."""
     init_from: str | None = None
     """A san-td3 checkpoint to start the student from (continues an earlier distillation)."""
     depth_memory: bool = False
@@ -92,14 +94,21 @@ class DistillConfig:
             raise ValueError(f"regret_weight must be >= 0, got {self.regret_weight}")
         if self.ego_sectors < 0:
             raise ValueError(f"ego_sectors must be >= 0, got {self.ego_sectors}")
+        if self.teacher_search_mode not in (*SEARCH_MODES, "auto"):
+            raise ValueError(f"teacher_search_mode {self.teacher_search_mode!r}: expected one of "
+                             f"{', '.join((*SEARCH_MODES, 'auto'))}")
         for name in ("teacher_gap_m", "teacher_memory_s"):
             value = getattr(self, name)
             if value is not None and not value > 0.0:
                 raise ValueError(f"{name} must be > 0, got {value}")
 
 
+LARGE_ARENA_M = 6.0
+"""`teacher_for(search="auto")`: in arenas larger than this the searching teacher drives on at once."""
+
+
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
-                memory_s: float | None = None, search: bool = False) -> PrivilegedTeacher:
+                memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
     `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
@@ -121,7 +130,10 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
     if memory_s is not None:
         config = replace(config, memory_s=memory_s)
     if search:
-        config = replace(config, search_until_found=True)
+        mode = "spin" if search is True else str(search)
+        if mode == "auto":  # turning finds a target in a small arena; in a large room it hides behind people
+            mode = "waypoint" if max(env.scenario.arena_x_m, env.scenario.arena_y_m) > LARGE_ARENA_M else "spin_then_waypoint"
+        config = replace(config, search_until_found=True, search_mode=mode, search_spin_s=search_spin_s)
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
 
@@ -260,7 +272,8 @@ class Distiller:
         self.rng = np.random.default_rng(config.seed)
         self.envs = {name: CrowdNavEnv(scenario=name) for name in config.scenarios}
         self.teachers = {name: teacher_for(env, config.fov_aware_teacher, config.full_teacher_for_crossing,
-                                           config.teacher_gap_m, config.teacher_memory_s, config.teacher_search)
+                                           config.teacher_gap_m, config.teacher_memory_s,
+                                           config.teacher_search and config.teacher_search_mode)
                          for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
         grown: set[str] = set()

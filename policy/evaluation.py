@@ -18,6 +18,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from policy.teacher import SEARCH_MODES
 from safety.rules import Outcome
 
 
@@ -63,10 +64,10 @@ class TeacherController:
     name = "teacher"
 
     def __init__(self, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
-                 memory_s: float | None = None, search: bool = False) -> None:
+                 memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None) -> None:
         self.env = None
         self.teacher = None
-        self.settings = (fov_aware, full_for_crossing, safety_gap_m, memory_s, search)
+        self.settings = (fov_aware, full_for_crossing, safety_gap_m, memory_s, search, search_spin_s)
         self.name = "teacher-fov" if fov_aware else "teacher"
 
     def bind(self, env) -> None:
@@ -83,12 +84,13 @@ class TeacherController:
         return self.teacher.act(self.env.privileged_state())
 
 
-TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s"}
+TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s", "spin": "search_spin_s"}
 
 
 def parse_teacher_spec(spec: str) -> TeacherController:
-    """'teacher' or 'teacher-fov', optionally with ':gap=M,memory=S,crossing=full,search' (`sanav distill`'s
-    --teacher-gap, --teacher-memory, --full-teacher-for-crossing and --teacher-search)."""
+    """'teacher' or 'teacher-fov', optionally with ':gap=M,memory=S,crossing=full,search[=MODE],spin=S'
+    (`sanav distill`'s --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search and
+    --teacher-search-spin)."""
     kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {"fov_aware": kind == "teacher-fov"}
     for item in filter(None, options.split(",")):
@@ -96,15 +98,16 @@ def parse_teacher_spec(spec: str) -> TeacherController:
         if key == "crossing" and value == "full":
             kwargs["full_for_crossing"] = True
             continue
-        if item == "search":
-            kwargs["search"] = True
+        if key == "search" and (not value or value in (*SEARCH_MODES, "auto")):
+            kwargs["search"] = value or True
             continue
         try:
             number = float(value)
         except ValueError:
             number = float("nan")
         if key not in TEACHER_OPTIONS or not number > 0.0:
-            raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0), crossing=full or search")
+            raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0), crossing=full, "
+                             f"search[={'|'.join((*SEARCH_MODES, 'auto'))}] or spin=S (> 0)")
         kwargs[TEACHER_OPTIONS[key]] = number
     return TeacherController(**kwargs)
 

@@ -52,6 +52,16 @@ class TeacherConfig:
     knows. Most episodes start with the target out of view; a teacher that turns the short way to it gives
     labels the student cannot tell apart, and regression averages left and right into driving on ahead."""
     search_w_radps: float = 1.2
+    search_mode: str = "spin"
+    """How to search: "spin" turns on the spot; "waypoint" drives to the target memory's search waypoint
+    (`state["search_waypoint_xy"]`, ahead of the start pose) and spins once there; "spin_then_waypoint"
+    spins for `search_spin_s` first. A target hidden behind pedestrians is never found by turning alone."""
+    search_spin_s: float | None = None
+    """How long "spin_then_waypoint" spins first (None: one full turn at `search_w_radps`)."""
+    search_reach_m: float = 0.5
+
+
+SEARCH_MODES = ("spin", "waypoint", "spin_then_waypoint")
 
 
 class PrivilegedTeacher:
@@ -128,6 +138,10 @@ class PrivilegedTeacher:
         cfg = self.config
         pose = state["robot_pose"]
         target = state["target_xy"]
+        searching = cfg.search_until_found and not bool(state.get("target_found", True))
+        spinning = searching and self._search_spins(state)
+        if searching and not spinning:
+            target = np.asarray(state["search_waypoint_xy"], float)
         path = self._rollout(pose)  # (K, T, 2)
         gap = np.full(path.shape[:2], np.inf)
         usable = self.visible_obstacles(state)
@@ -144,6 +158,11 @@ class PrivilegedTeacher:
         wall_gap = np.hypot(dx, dy).min(axis=-1) - FOOTPRINT_RADIUS_M
         gap = np.minimum(gap, wall_gap)
         min_gap = gap.min(axis=1)
+        if spinning:
+            # Turn left at the search rate, as slowly forward as keeps clear.
+            clearance = cfg.clearance_weight * np.minimum(min_gap, cfg.clearance_cap_m)
+            speed, turn = self.candidates[:, 0], self.candidates[:, 1]
+            return clearance - np.abs(turn - cfg.search_w_radps) / (2 * W_MAX_RADPS) - 0.2 * speed / V_MAX_MPS, min_gap
         final = path[:, -1, :]
         start_dist = np.linalg.norm(target - pose[:2]) - TARGET_BASE_RADIUS_M - FOOTPRINT_RADIUS_M
         dist_to_target = np.linalg.norm(final - target, axis=1) - TARGET_BASE_RADIUS_M - FOOTPRINT_RADIUS_M
@@ -154,10 +173,6 @@ class PrivilegedTeacher:
         until_reached = np.arange(len(self.times))[None, :] <= first[:, None]
         min_gap = np.where(until_reached, gap, np.inf).min(axis=1)
         clearance = cfg.clearance_weight * np.minimum(min_gap, cfg.clearance_cap_m)
-        if cfg.search_until_found and not bool(state.get("target_found", True)):
-            # Searching: turn left at the search rate, as slowly forward as keeps clear.
-            speed, turn = self.candidates[:, 0], self.candidates[:, 1]
-            return clearance - np.abs(turn - cfg.search_w_radps) / (2 * W_MAX_RADPS) - 0.2 * speed / V_MAX_MPS, min_gap
         progress = start_dist - np.where(reached, 0.0, dist_to_target)
         final_heading = pose[2] + self.candidates[:, 1] * self.times[-1]
         bearing = np.arctan2(target[1] - final[:, 1], target[0] - final[:, 0])
@@ -167,6 +182,19 @@ class PrivilegedTeacher:
             w_now = float(state["robot_twist"][-1])  # (v, lateral, w)
             score = score - cfg.turn_consistency_weight * np.abs(self.candidates[:, 1] - w_now) / (2 * W_MAX_RADPS)
         return score, min_gap
+
+
+    def _search_spins(self, state: dict[str, np.ndarray]) -> bool:
+        """Whether a searching tick turns on the spot (else it drives to the search waypoint)."""
+        cfg = self.config
+        if cfg.search_mode not in SEARCH_MODES:
+            raise ValueError(f"search_mode {cfg.search_mode!r}: expected one of {', '.join(SEARCH_MODES)}")
+        if cfg.search_mode == "spin":
+            return True
+        spin_s = 2 * np.pi / cfg.search_w_radps if cfg.search_spin_s is None else cfg.search_spin_s
+        if cfg.search_mode == "spin_then_waypoint" and float(state["search_s"]) < spin_s:
+            return True
+        return bool(np.linalg.norm(state["search_waypoint_xy"] - state["robot_pose"][:2]) < cfg.search_reach_m)
 
 
 REJECT_REGRET = 0.5

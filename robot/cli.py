@@ -360,7 +360,8 @@ def distill(
     full_teacher_for_crossing: Annotated[bool, typer.Option(help="With --fov-aware-teacher: full information where obstacles cross the path.")] = False,
     teacher_gap: Annotated[float | None, typer.Option(help="The teacher's safety gap in m (default 0.12).")] = None,
     teacher_memory: Annotated[float | None, typer.Option(help="How long the FOV-aware teacher remembers what it saw, s (default 1.5).")] = None,
-    teacher_search: Annotated[bool, typer.Option(help="Until the robot has found the target, the teacher searches for it (turns left) as the student must.")] = False,
+    teacher_search: Annotated[bool, typer.Option(help="Until the robot has found the target, the teacher searches for it as the student must.")] = False,
+    teacher_search_mode: Annotated[str, typer.Option(help="With --teacher-search: spin (turn on the spot), waypoint (drive to the target memory's search waypoint 7 m ahead, then spin), spin_then_waypoint, or auto (waypoint in rooms, spin_then_waypoint in small arenas).")] = "spin",
     init_from: Annotated[Path | None, typer.Option(help="Start the student from this san-td3 checkpoint.")] = None,
     beta: Annotated[str | None, typer.Option(help="Teacher share per round, comma-separated (default 1,.5,.3,.2,.1).")] = None,
     depth_memory: Annotated[bool, typer.Option(help="The student's SAN also reads each step's depth profile (grown from --init-from).")] = False,
@@ -381,7 +382,7 @@ def distill(
                             hours=hours, seed=seed, num_threads=num_threads, fov_aware_teacher=fov_aware_teacher,
                             full_teacher_for_crossing=full_teacher_for_crossing, teacher_gap_m=teacher_gap,
                             teacher_memory_s=teacher_memory,
-                            teacher_search=teacher_search, init_from=str(init_from) if init_from else None,
+                            teacher_search=teacher_search, teacher_search_mode=teacher_search_mode, init_from=str(init_from) if init_from else None,
                             depth_memory=depth_memory or ego_memory or target_memory, target_memory=target_memory,
                             ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr, near_weight=near_weight, regret_weight=regret_weight,
                             eval_episodes=eval_episodes, **extra)

@@ -368,7 +368,15 @@ class CrowdNavEnv(gym.Env):
             # Whether the robot's detector has seen the target in this episode (what a search-aware teacher
             # may know; the student reads it from its target memory and history).
             "target_found": np.array(self._target_memory.known or bool(self._target_history[:, HIST_VISIBLE].any())),
+            # The target memory's search waypoint, in the world frame, and how long the robot has searched.
+            "search_waypoint_xy": self._robot_to_world(self._target_memory.search_xy),
+            "search_s": np.array(self._target_memory.search_s),
         }
+
+    def _robot_to_world(self, point: np.ndarray) -> np.ndarray:
+        x, y, yaw = self.world.robot_pose
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.array([x + c * point[0] - s * point[1], y + s * point[0] + c * point[1]])
 
 
 def _pick_backend(requested: str) -> str:

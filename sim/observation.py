@@ -125,6 +125,8 @@ DETECTOR_HFOV_DEG = 69.4
 sim's `DETECTOR_CAMERA`)."""
 TARGET_MEMORY_AGE_S = 10.0
 """Ages enter as a fraction of this, capped at 1."""
+SEARCH_WAYPOINT_M = 7.0
+"""Until the target is first seen, the memory carries a search waypoint this far ahead of the start pose."""
 
 
 class TargetMemory:
@@ -147,20 +149,19 @@ class TargetMemory:
         self.known = False
         self.xy = np.zeros(2)  # robot frame: x forward, y left, metres
         self.age_s = 0.0
+        # Before the first sighting: where to search (ahead of the start pose) and for how long it has searched.
+        self.search_xy = np.array([SEARCH_WAYPOINT_M, 0.0])
+        self.search_s = 0.0
 
     def update(self, action: np.ndarray, visible: bool, u: float, depth_m: float | None,
                period_s: float = CONTROL_PERIOD_S) -> None:
-        """Carry the point through one period of `action` (exact unicycle arc), then take a sighting with depth."""
+        """Carry the points through one period of `action` (exact unicycle arc), then take a sighting with depth."""
         if self.known:
-            v, w = float(action[0]), float(action[1])
-            turn = w * period_s
-            # The robot's displacement in its old frame, along the chord of its arc.
-            chord = v * period_s if abs(turn) < 1e-9 else 2.0 * v / w * math.sin(turn / 2.0)
-            moved = np.array([chord * math.cos(turn / 2.0), chord * math.sin(turn / 2.0)])
-            c, s = math.cos(turn), math.sin(turn)
-            rel = self.xy - moved
-            self.xy = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
+            self.xy = carried(self.xy, action, period_s)
             self.age_s += period_s
+        else:
+            self.search_xy = carried(self.search_xy, action, period_s)
+            self.search_s += period_s
         if visible and depth_m is not None and depth_m > 0.0:
             lateral = -u * self.tan_half_fov * depth_m  # image u grows to the right; y is to the left
             centre = np.array([depth_m, lateral])
@@ -171,8 +172,22 @@ class TargetMemory:
             self.age_s = 0.0
 
     def features(self) -> np.ndarray:
-        """[known, x / 5 m, y / 5 m, age / 10 s capped at 1], all zeros until the target was first seen."""
+        """[known, x / 5 m, y / 5 m, age / 10 s capped at 1]; until the target was first seen, [0, the search
+        waypoint's x / 5 m and y / 5 m, the time searched / 10 s capped at 1]."""
         if not self.known:
-            return np.zeros(TARGET_MEMORY_FEATURES, np.float32)
+            x, y = np.clip(self.search_xy / TARGET_MEMORY_SCALE_M, -TARGET_MEMORY_BOUND, TARGET_MEMORY_BOUND)
+            return np.array([0.0, x, y, min(self.search_s / TARGET_MEMORY_AGE_S, 1.0)], np.float32)
         x, y = np.clip(self.xy / TARGET_MEMORY_SCALE_M, -TARGET_MEMORY_BOUND, TARGET_MEMORY_BOUND)
         return np.array([1.0, x, y, min(self.age_s / TARGET_MEMORY_AGE_S, 1.0)], np.float32)
+
+
+def carried(point: np.ndarray, action: np.ndarray, period_s: float) -> np.ndarray:
+    """A world-fixed point in the robot frame after the robot drove `action` for `period_s` (exact unicycle arc)."""
+    v, w = float(action[0]), float(action[1])
+    turn = w * period_s
+    # The robot's displacement in its old frame, along the chord of its arc.
+    chord = v * period_s if abs(turn) < 1e-9 else 2.0 * v / w * math.sin(turn / 2.0)
+    moved = np.array([chord * math.cos(turn / 2.0), chord * math.sin(turn / 2.0)])
+    c, s = math.cos(turn), math.sin(turn)
+    rel = point - moved
+    return np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])

@@ -11,12 +11,18 @@ import torch
 from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S
 from sim.detection_emulation import DETECTOR_CAMERA
 from sim.layout import TARGET_BASE_RADIUS_M
-from sim.observation import DETECTOR_HFOV_DEG, TARGET_MEMORY_AGE_S, TARGET_MEMORY_SCALE_M, TargetMemory
+from sim.observation import (
+    DETECTOR_HFOV_DEG,
+    SEARCH_WAYPOINT_M,
+    TARGET_MEMORY_AGE_S,
+    TARGET_MEMORY_SCALE_M,
+    TargetMemory,
+)
 
 
 def test_a_sighting_places_the_target_by_its_depth_and_image_position() -> None:
     memory = TargetMemory()
-    np.testing.assert_array_equal(memory.features(), np.zeros(4, np.float32))
+    np.testing.assert_allclose(memory.features(), [0.0, SEARCH_WAYPOINT_M / TARGET_MEMORY_SCALE_M, 0.0, 0.0])
     memory.update(np.zeros(2), True, 0.0, 2.0)
     np.testing.assert_allclose(memory.xy, [2.0 + TARGET_BASE_RADIUS_M + CAMERA_FORWARD_M, 0.0])
     memory.update(np.zeros(2), True, 0.5, 2.0)  # right of the image centre: to the robot's right
@@ -47,7 +53,23 @@ def test_without_depth_or_detection_the_memory_is_carried_not_replaced() -> None
         memory.update(np.zeros(2), False, 0.0, None)
     assert memory.features()[3] == 1.0, "the age is capped"
     memory.reset()
-    assert not memory.known and not memory.features().any()
+    assert not memory.known and memory.features()[0] == 0.0 and memory.features()[3] == 0.0
+
+
+def test_before_the_first_sighting_it_carries_a_search_waypoint_and_the_time_searched() -> None:
+    memory = TargetMemory()
+    # Half a turn on the spot, then 1 s ahead at 0.5 m/s: the waypoint (7 m ahead at the start) is behind, 7.5 m.
+    for _ in range(10):
+        memory.update(np.array([0.0, math.pi]), False, 0.0, None)
+    for _ in range(10):
+        memory.update(np.array([0.5, 0.0]), False, 0.0, None)
+    np.testing.assert_allclose(memory.search_xy, [-(SEARCH_WAYPOINT_M + 0.5), 0.0], atol=1e-9)
+    np.testing.assert_allclose(memory.features(), [0.0, -(SEARCH_WAYPOINT_M + 0.5) / TARGET_MEMORY_SCALE_M, 0.0,
+                                                   2.0 / TARGET_MEMORY_AGE_S], atol=1e-6)
+    memory.update(np.zeros(2), True, 0.0, 2.0)
+    assert memory.features()[0] == 1.0 and memory.features()[3] == 0.0, "a sighting replaces the search"
+    memory.update(np.array([0.5, 0.0]), False, 0.0, None)
+    assert memory.search_s == pytest.approx(2.1), "the search clock stops once the target was found"
 
 
 def test_an_arc_is_carried_exactly() -> None:

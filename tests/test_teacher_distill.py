@@ -152,9 +152,10 @@ def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval
     controller = make_controller("teacher-fov:gap=0.2,memory=2.0,crossing=full")
     controller.bind(env)
     assert controller.teacher.config == teacher_for(env, True, True, 0.2, 2.0).config
-    assert make_controller("teacher").settings == (False, False, None, None, False)
-    assert make_controller("teacher-fov:search").settings == (True, False, None, None, True)
-    for bad in ("teacher-fov:gap=0", "teacher-fov:memory=x", "teacher:speed=1"):
+    assert make_controller("teacher").settings == (False, False, None, None, False, None)
+    assert make_controller("teacher-fov:search").settings == (True, False, None, None, True, None)
+    assert make_controller("teacher-fov:search=auto,spin=3").settings == (True, False, None, None, "auto", 3.0)
+    for bad in ("teacher-fov:gap=0", "teacher-fov:memory=x", "teacher:speed=1", "teacher-fov:search=wander"):
         with pytest.raises(ValueError, match="teacher option"):
             parse_teacher_spec(bad)
     with pytest.raises(ValueError, match="teacher_gap_m"):
