@@ -263,3 +263,41 @@ def test_the_env_says_when_the_robots_detector_has_found_the_target() -> None:
         if obs["target"][0]:
             break
     assert obs["target"][0] and env.privileged_state()["target_found"]
+
+
+def test_a_moving_search_spins_a_full_turn_then_drives_to_the_memorys_waypoint() -> None:
+    config = TeacherConfig(fov_deg=69.4, search_until_found=True, search_mode="spin_then_waypoint")
+    scene = {**state([], []), "target_xy": np.array([0.0, -3.0]), "target_found": np.array(False),
+             "search_waypoint_xy": np.array([0.0, 3.0])}  # waypoint to the left, target (unknown) to the right
+    spinning = PrivilegedTeacher(RADIUS, FAR_WALL, config).act({**scene, "search_s": np.array(1.0)})
+    assert spinning[1] > 1.0 and spinning[0] < 0.2, "first a turn on the spot"
+    full_turn_s = 2 * np.pi / config.search_w_radps
+    driving = PrivilegedTeacher(RADIUS, FAR_WALL, config).act({**scene, "search_s": np.array(full_turn_s + 0.1)})
+    assert driving[1] > 0.5, "then towards the waypoint, not the target it cannot know"
+    ahead = PrivilegedTeacher(RADIUS, FAR_WALL, dataclasses.replace(config, search_mode="waypoint"))
+    straight = ahead.act({**scene, "search_s": np.array(0.0), "search_waypoint_xy": np.array([7.0, 0.0])})
+    assert straight[0] > 0.4 and abs(straight[1]) < 0.3, "waypoint mode drives at once"
+    there = ahead.act({**scene, "search_s": np.array(0.0), "search_waypoint_xy": np.array([0.3, 0.0])})
+    assert there[1] > 1.0 and there[0] < 0.2, "at the waypoint it turns on the spot"
+    with pytest.raises(ValueError, match="search_mode"):
+        PrivilegedTeacher(RADIUS, FAR_WALL, dataclasses.replace(config, search_mode="wander")).act(scene)
+
+
+def test_auto_search_drives_on_in_rooms_and_finds_a_target_that_spinning_never_sees() -> None:
+    from policy.distill import teacher_for
+    from policy.evaluation import make_controller, run_episode
+    from sim.env import CrowdNavEnv
+    from sim.observation import SEARCH_WAYPOINT_M
+
+    room, arena = CrowdNavEnv(scenario="room_static"), CrowdNavEnv(scenario="dynamic8")
+    assert teacher_for(room, True, search="auto").config.search_mode == "waypoint"
+    assert teacher_for(arena, True, search="auto").config.search_mode == "spin_then_waypoint"
+    room.reset(seed=0)
+    x, y, yaw = room.world.robot_pose
+    start = room.privileged_state()
+    np.testing.assert_allclose(start["search_waypoint_xy"], [x + SEARCH_WAYPOINT_M * np.cos(yaw),
+                                                               y + SEARCH_WAYPOINT_M * np.sin(yaw)], atol=1e-6)
+    # Room episode 0: the target stands behind the pedestrians, out of sight from the start.
+    assert not start["target_found"]
+    assert run_episode(room, make_controller("teacher-fov:search"), 0, 0).outcome == "timeout"
+    assert run_episode(room, make_controller("teacher-fov:search=auto"), 0, 0).outcome == "success"
