@@ -1,15 +1,32 @@
 #!/usr/bin/env bash
 # Train the shipped policy from scratch on this machine (the README's reproduction command) and report the
-# wall-clock: stage 1 distils the full-information teacher into the depth student (DAgger, 14 rounds);
-# stage 2 goes on with the FOV-aware teacher (it plans only around obstacles the camera saw lately, where
-# they stand, and keeps the way it turns), whose labels the student can explain from what it sees.
-# Usage: scripts/train_shipped.sh [RUN_ROOT]    then: sanav eval-all --policy RUN_ROOT/stage2/best_policy.pt
+# wall-clock. Six distillation stages (DAgger), each continuing the last:
+#   1. the full-information teacher (14 rounds);
+#   2. the FOV-aware teacher: it plans only around obstacles the camera saw lately, where they stand, and
+#      keeps the way it turns, so the student can explain its labels from what it sees (5 rounds);
+#   3. + the egocentric memory of the last 1.5 s of depth (7 rounds);
+#   4. + the target memory, where the target was last seen (7 rounds);
+#   5. + a teacher that searches as the student must until the robot has found the target (3 rounds);
+#   6. the search moves (drives to the target memory's waypoint in rooms, spins first in small arenas), with
+#      a wider gap and a longer obstacle memory for the teacher, the full teacher where obstacles cross (7 rounds).
+# The shipped checkpoint is stage 6's last round. Rounds, not hours, bound every stage but the first, so the
+# recipe is the one that made the shipped checkpoint whatever the machine's speed.
+# Usage: scripts/train_shipped.sh [RUN_ROOT]    then: sanav eval-all --policy RUN_ROOT/stage6/policy.pt
 set -euo pipefail
 root=${1:-runs/shipped}
 cd "$(dirname "$0")/.."
 sanav() { if [[ -x .venv/bin/sanav ]]; then .venv/bin/sanav "$@"; else command sanav "$@"; fi; }
 start=$(date +%s)
+common=(--beta 0.3,0.2,0.1 --fov-aware-teacher)
 sanav distill --run-dir "$root/stage1" --rounds 14 --steps-per-round 10000 --updates-per-round 1500 --hours 1.25
-sanav distill --run-dir "$root/stage2" --rounds 60 --hours 1.6 --fov-aware-teacher --seed 2 \
-  --init-from "$root/stage1/policy.pt" --beta 0.3,0.2,0.1
+sanav distill --run-dir "$root/stage2" --rounds 5 --seed 2 --init-from "$root/stage1/policy.pt" "${common[@]}"
+sanav distill --run-dir "$root/stage3" --rounds 7 --seed 4 --init-from "$root/stage2/policy.pt" "${common[@]}" \
+  --ego-memory --eval-episodes 40
+sanav distill --run-dir "$root/stage4" --rounds 7 --seed 8 --init-from "$root/stage3/policy.pt" "${common[@]}" \
+  --ego-memory --target-memory --eval-episodes 40
+sanav distill --run-dir "$root/stage5" --rounds 3 --seed 9 --init-from "$root/stage4/policy.pt" "${common[@]}" \
+  --ego-memory --target-memory --teacher-search --eval-episodes 40
+sanav distill --run-dir "$root/stage6" --rounds 7 --seed 11 --init-from "$root/stage5/policy.pt" "${common[@]}" \
+  --ego-memory --target-memory --teacher-search --teacher-search-mode auto --full-teacher-for-crossing \
+  --teacher-gap 0.2 --teacher-memory 2.0 --eval-episodes 40
 echo "wall-clock: $(( ($(date +%s) - start) / 60 )) min on $(nproc) cores" | tee "$root/wall_clock.txt"
