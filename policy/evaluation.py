@@ -89,8 +89,8 @@ TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s", "spin": "search_
 
 def parse_teacher_spec(spec: str) -> TeacherController:
     """'teacher' or 'teacher-fov', optionally with ':gap=M,memory=S,crossing=full,search[=MODE],spin=S'
-    (`sanav distill`'s --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search and
-    --teacher-search-spin)."""
+    (`sanav distill`'s --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search with
+    --teacher-search-mode; spin=S, how long spin_then_waypoint turns first, is for evaluation only)."""
     kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {"fov_aware": kind == "teacher-fov"}
     for item in filter(None, options.split(",")):

@@ -47,10 +47,10 @@ class TeacherConfig:
     """False: plan as if obstacles stood still (the berth still grows with look-ahead), as a student that sees
     one depth frame must."""
     search_until_found: bool = False
-    """Until the robot's detector has found the target (`state["target_found"]`), search as the student must:
-    turn on the spot to the left, still keeping clear of everything, instead of heading for the target it
-    knows. Most episodes start with the target out of view; a teacher that turns the short way to it gives
-    labels the student cannot tell apart, and regression averages left and right into driving on ahead."""
+    """Until the robot's detector has found the target (`state["target_found"]`), search as the student must
+    (`search_mode`), still keeping clear of everything, instead of heading for the target it knows. Most
+    episodes start with the target out of view; a teacher that turns the short way to it gives labels the
+    student cannot tell apart, and regression averages left and right into driving on ahead."""
     search_w_radps: float = 1.2
     search_mode: str = "spin"
     """How to search: "spin" turns on the spot; "waypoint" drives to the target memory's search waypoint
@@ -59,6 +59,7 @@ class TeacherConfig:
     search_spin_s: float | None = None
     """How long "spin_then_waypoint" spins first (None: one full turn at `search_w_radps`)."""
     search_reach_m: float = 0.5
+    """Within this of the search waypoint the search turns on the spot (the waypoint is reached)."""
 
 
 SEARCH_MODES = ("spin", "waypoint", "spin_then_waypoint")
@@ -182,7 +183,6 @@ class PrivilegedTeacher:
             w_now = float(state["robot_twist"][-1])  # (v, lateral, w)
             score = score - cfg.turn_consistency_weight * np.abs(self.candidates[:, 1] - w_now) / (2 * W_MAX_RADPS)
         return score, min_gap
-
 
     def _search_spins(self, state: dict[str, np.ndarray]) -> bool:
         """Whether a searching tick turns on the spot (else it drives to the search waypoint)."""

@@ -139,6 +139,11 @@ class TargetMemory:
     still, so its last sighting, carried by dead reckoning over the commands since, says where it is now,
     as well as the commands say where the robot went. The env and the robot's `ObservationBuilder` run this
     same code. `update` takes the action applied before this frame, as the histories pair them.
+
+    Until the first sighting it carries a search waypoint instead, `SEARCH_WAYPOINT_M` ahead of the start
+    pose, and the time searched: all a searching teacher (`TeacherConfig.search_mode`) goes by, so the
+    student can know it too. In a room the target stands behind pedestrians at the far end, and turning on
+    the spot never finds it.
     """
 
     def __init__(self, hfov_deg: float = DETECTOR_HFOV_DEG) -> None:
