@@ -121,6 +121,7 @@ def test_d435_sized_colour_and_depth_pub_sub(clients: tuple[zenoh.Session, zenoh
     for colour, depth in zip(colours, depths, strict=True):
         color_pub.put(Image.from_array(colour, "rgb8", frame_id="camera_color_optical"))
         depth_pub.put(Image.from_array(depth, "z16", frame_id="camera_depth_optical"))
+        time.sleep(1 / 30)  # at the camera's rate: sensor topics drop under congestion by design (QoS drop)
     assert done.wait(5.0), {label: len(images) for label, images in received.items()}
     for label, sent in (("color", colours), ("depth", depths)):
         images = received[label][:3]
