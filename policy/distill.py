@@ -33,6 +33,16 @@ DEFAULT_MIX = ("dynamic12", "dynamic8", "dynamic4", "static4", "crossing8", "cro
                "room_crossing", "room_toward")
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def cosine_factor(update: int, updates: int, floor: float) -> float:
+    """Learning-rate factor of update `update` (0-based) of `updates`: 1 at the first, `floor` at the last."""
+    if updates <= 1:
+        return 1.0
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * update / (updates - 1)))
+
+
 @dataclass
 class DistillConfig:
     """DAgger settings (ours)."""
@@ -83,6 +93,10 @@ class DistillConfig:
     """Weight of the regret loss (0: off): the teacher's regret of the student's command, read off the
     teacher's candidate grid (`PrivilegedTeacher.act_with_regret`, bilinear between candidates). Regression
     alone averages two good ways round into the bad one between them; the regret says which is worse."""
+    lr_schedule: str = "constant"
+    """"cosine": each round's updates anneal every learning rate from its value to `lr_floor` of it (a warm
+    restart per round), so each saved round sits at the bottom of a cycle, not at Adam's full step noise."""
+    lr_floor: float = 0.05
     profile_lr_scale: float = 10.0
     """A grown student's depth-memory embedding learns this many times faster than the rest: grown at zero into
     a student already fitted without it, at the common rate its weights stayed near zero."""
@@ -92,6 +106,10 @@ class DistillConfig:
             raise ValueError(f"near_weight and near_gap_m must be > 0, got {self.near_weight} and {self.near_gap_m}")
         if not self.regret_weight >= 0.0:
             raise ValueError(f"regret_weight must be >= 0, got {self.regret_weight}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule {self.lr_schedule!r}: expected one of {', '.join(LR_SCHEDULES)}")
+        if not 0.0 <= self.lr_floor <= 1.0:
+            raise ValueError(f"lr_floor must be in [0, 1], got {self.lr_floor}")
         if self.ego_sectors < 0:
             raise ValueError(f"ego_sectors must be >= 0, got {self.ego_sectors}")
         if self.teacher_search_mode not in (*SEARCH_MODES, "auto"):
@@ -353,7 +371,12 @@ class Distiller:
 
     def train(self, updates: int) -> float:
         losses = []
-        for _ in range(updates):
+        base_lrs = [group["lr"] for group in self.optimizer.param_groups]
+        for k in range(updates):
+            if self.config.lr_schedule == "cosine":
+                factor = cosine_factor(k, updates, self.config.lr_floor)
+                for group, base in zip(self.optimizer.param_groups, base_lrs, strict=True):
+                    group["lr"] = base * factor
             batch = self.data.sample(self.rng, self.config.batch_size)
             predicted = self.agent.actor(self.agent.encoder(obs_to_tensors(batch.obs)))
             target = self.scaler.to_normalised(torch.as_tensor(batch.label))
@@ -368,6 +391,8 @@ class Distiller:
             loss.backward()
             self.optimizer.step()
             losses.append(loss.item())
+        for group, base in zip(self.optimizer.param_groups, base_lrs, strict=True):
+            group["lr"] = base
         # The TD3 targets start from the distilled networks, so a fine-tune begins consistent.
         self.agent.encoder_target.load_state_dict(self.agent.encoder.state_dict())
         self.agent.actor_target.load_state_dict(self.agent.actor.state_dict())

@@ -368,6 +368,7 @@ def distill(
     ego_memory: Annotated[bool, typer.Option(help="The student's SAN also reads an egocentric map of the last 1.5 s built from the profiles and its actions (implies --depth-memory).")] = False,
     target_memory: Annotated[bool, typer.Option(help="The student also reads where the target was last seen, carried by its actions (implies --depth-memory).")] = False,
     lr: Annotated[float, typer.Option(help="Adam learning rate of the student.")] = 3e-4,
+    lr_schedule: Annotated[str, typer.Option(help="constant, or cosine: each round anneals the rate to 5 % of it, so every saved round ends a cycle.")] = "constant",
     near_weight: Annotated[float, typer.Option(help="Loss weight of samples within 0.5 m of an obstacle (1: all alike).")] = 1.0,
     regret_weight: Annotated[float, typer.Option(help="Weight of the teacher's regret of the student's command in the loss (0: off).")] = 0.0,
     eval_episodes: Annotated[int, typer.Option(help="dynamic12 episodes that judge each round (best_policy.pt).")] = 30,
@@ -384,7 +385,7 @@ def distill(
                             teacher_memory_s=teacher_memory,
                             teacher_search=teacher_search, teacher_search_mode=teacher_search_mode, init_from=str(init_from) if init_from else None,
                             depth_memory=depth_memory or ego_memory or target_memory, target_memory=target_memory,
-                            ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr, near_weight=near_weight, regret_weight=regret_weight,
+                            ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr, lr_schedule=lr_schedule, near_weight=near_weight, regret_weight=regret_weight,
                             eval_episodes=eval_episodes, **extra)
     except ValueError as exc:
         _fail(f"distill: {exc}")

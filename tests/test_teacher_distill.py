@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from policy.checkpoint import load_agent
-from policy.distill import DistillConfig, Distiller
+from policy.distill import DistillConfig, Distiller, cosine_factor
 from policy.teacher import PrivilegedTeacher, TeacherConfig
 from robot.platform import CONTROL_PERIOD_S
 
@@ -127,6 +127,40 @@ def test_samples_beside_an_obstacle_weigh_more_and_weight_one_is_plain_mse(tmp_p
     distiller.rng.bit_generator.state = state
     distiller.optimizer.param_groups[0]["lr"] = 0.0  # measure the loss, leave the student as it is
     assert distiller.train(1) == pytest.approx(expected, rel=1e-5)
+
+
+def test_a_cosine_round_anneals_every_rate_to_the_floor_and_restores_it(tmp_path) -> None:
+    assert cosine_factor(0, 5, 0.05) == 1.0 and cosine_factor(4, 5, 0.05) == pytest.approx(0.05)
+    assert cosine_factor(2, 5, 0.05) == pytest.approx(0.525)
+    distiller = collected(tmp_path, "static4", 60, beta=1.0, batch_size=8, lr_schedule="cosine")
+    assert len(distiller.optimizer.param_groups) == 1
+    distiller.optimizer.add_param_group({"params": [torch.nn.Parameter(torch.zeros(1))], "lr": 1e-2})
+    seen: list[list[float]] = []
+    step = distiller.optimizer.step
+
+    def recording_step(*args, **kwargs):
+        seen.append([group["lr"] for group in distiller.optimizer.param_groups])
+        return step(*args, **kwargs)
+
+    distiller.optimizer.step = recording_step
+    distiller.train(5)
+    lrs = np.array(seen)
+    assert lrs[0] == pytest.approx([3e-4, 1e-2]) and lrs[-1] == pytest.approx([3e-4 * 0.05, 1e-2 * 0.05])
+    assert (np.diff(lrs, axis=0) < 0).all(), "each rate falls through the round"
+    assert [g["lr"] for g in distiller.optimizer.param_groups] == pytest.approx([3e-4, 1e-2])
+
+
+def test_constant_schedule_keeps_the_rate_and_a_bad_schedule_is_refused(tmp_path) -> None:
+    distiller = collected(tmp_path, "static4", 40, beta=1.0, batch_size=8)
+    seen: list[float] = []
+    step = distiller.optimizer.step
+    distiller.optimizer.step = lambda: (seen.append(distiller.optimizer.param_groups[0]["lr"]), step())
+    distiller.train(3)
+    assert seen == [3e-4] * 3
+    with pytest.raises(ValueError, match="lr_schedule"):
+        DistillConfig(lr_schedule="linear")
+    with pytest.raises(ValueError, match="lr_floor"):
+        DistillConfig(lr_floor=1.5)
 
 
 def test_distill_refuses_a_weight_that_is_not_positive(tmp_path) -> None:
