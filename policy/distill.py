@@ -312,7 +312,7 @@ class Distiller:
                                        or config.target_memory,
                                        ego_sectors=config.ego_sectors)
             self.agent = make_agent(train_config, first.spec_obs)
-            if config.target_memory:  # TD3 training does not carry it yet, so it is grown on here
+            if config.target_memory:  # grown on at zero, as the staged runs grew it
                 self.agent = grow_depth_memory(self.agent, config.ego_sectors, target_memory=True)
         self.scaler = ActionScaler()
         # Only a grown student's profile embedding learns faster: one trained with it from the start does not

@@ -11,7 +11,8 @@ What a slot stores: the depth frame as uint8 (quantised over [0, depth_max_m]: 2
 depth_max_m / 255 = 31.4 mm at 8 m, so the round-trip error is at most 15.7 mm; 0 stays 0 = no data;
 about 3.9 kB a step at 48x80, 4.4 kB with `shift_px=2`, so 10^6 steps take ~4 GB), the
 7-vector `target`, and only the *newest* row of each history (`target_history[-1]`, `action_history[-1]`,
-`history_mask[-1]`, `depth_history[-1]`, 64 bytes). The 20-row windows are rebuilt at sample time from the preceding slots of the same
+`history_mask[-1]`, `depth_history[-1]`, 64 bytes), and `target_memory` whole (a carried state, not a window). The
+20-row windows are rebuilt at sample time from the preceding slots of the same
 episode; rows before the episode's start come back as zeros with mask 0. This reproduces the env's windows
 exactly as long as the env's histories are a sliding window over this episode, zero-padded with mask 0 at
 its start; `add` checks the part of that it can check cheaply (a first observation has no valid row except
@@ -41,7 +42,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.observation import PROFILE_BINS, TARGET_FEATURES, TARGET_HISTORY_FEATURES, ObservationSpec
+from sim.observation import (
+    PROFILE_BINS,
+    TARGET_FEATURES,
+    TARGET_HISTORY_FEATURES,
+    TARGET_MEMORY_FEATURES,
+    ObservationSpec,
+)
 
 ACTION_DIM = 2
 _FORMAT_VERSION = 1
@@ -92,6 +99,7 @@ class ReplayBuffer:
         self.newest_action_row = np.zeros((*shape, ACTION_DIM), np.float32)
         self.newest_mask = np.zeros(shape, np.float32)
         self.newest_profile_row = np.zeros((*shape, PROFILE_BINS), np.float32)
+        self.target_memory = np.zeros((*shape, TARGET_MEMORY_FEATURES), np.float32)
         self.action = np.zeros((*shape, ACTION_DIM), np.float32)
         self.reward = np.zeros(shape, np.float32)
         self.terminated = np.zeros(shape, bool)
@@ -118,6 +126,7 @@ class ReplayBuffer:
         "newest_action_row",
         "newest_mask",
         "newest_profile_row",
+        "target_memory",
         "action",
         "reward",
         "terminated",
@@ -146,6 +155,8 @@ class ReplayBuffer:
         self.newest_mask[slot, env_id] = obs["history_mask"][-1]
         if "depth_history" in obs:
             self.newest_profile_row[slot, env_id] = obs["depth_history"][-1]
+        if "target_memory" in obs:
+            self.target_memory[slot, env_id] = obs["target_memory"]
         self.has_transition[slot, env_id] = False
         self.terminated[slot, env_id] = False
         self.truncated[slot, env_id] = False
@@ -261,6 +272,7 @@ class ReplayBuffer:
             "action_history": self._flat["newest_action_row"][rows] * inside[..., None],
             "history_mask": self._flat["newest_mask"][rows] * inside,
             "depth_history": self._flat["newest_profile_row"][rows] * inside[..., None],
+            "target_memory": self._flat["target_memory"][flat],
         }
 
     def _frames(self, flat: np.ndarray, augment: bool) -> np.ndarray:
@@ -385,7 +397,7 @@ class ReplayBuffer:
                 shift_px=meta["shift_px"],
             )
             for name in cls._ARRAYS:
-                if name not in data.files:  # a buffer from before the depth memory: its profiles stay zero
+                if name not in data.files:  # a buffer from before the depth / target memory: those stay zero
                     continue
                 stored = data[name]
                 getattr(buffer, name)[: len(stored)] = stored

@@ -74,6 +74,9 @@ class TrainConfig:
     ego_sectors: int = 0
     """san-td3 / dqn-san: the SAN also reads an egocentric map of the last frames (`policy.ego_memory`, ours;
     implies depth_memory). 0: off."""
+    target_memory: bool = False
+    """san-td3 / dqn-san: the SAN also reads the target memory (`sim.observation.TargetMemory`, ours; implies
+    depth_memory), as the shipped policy does, so a TOML can fine-tune it."""
     init_from: str | None = None
     """A san-td3/td3 policy file (e.g. a distilled student) whose encoder and actor start the training; it
     also acts from the first step (no random-action warm-up)."""
@@ -98,7 +101,7 @@ class TrainConfig:
         self.extra_scenarios = tuple(self.extra_scenarios)  # TOML gives a list
         if self.algo not in ALGOS:
             raise ValueError(f"algo {self.algo!r}: expected one of {', '.join(ALGOS)}")
-        if (self.depth_memory or self.ego_sectors) and self.algo == "td3":
+        if (self.depth_memory or self.ego_sectors or self.target_memory) and self.algo == "td3":
             raise ValueError("depth_memory lives in the SAN's tokens; algo 'td3' has no SAN")
         if self.algo == "dqn-san" and (self.critic_warmup_updates or self.freeze_encoder):
             raise ValueError("critic_warmup_updates and freeze_encoder are TD3 options; dqn-san has no actor")
@@ -123,9 +126,9 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
 
 
 def make_agent(config: TrainConfig, spec):
-    memory = config.depth_memory or config.ego_sectors > 0
+    memory = config.depth_memory or config.ego_sectors > 0 or config.target_memory
     san = SanConfig(history_len=spec.history_len, depth_bins=PROFILE_BINS if memory else 0,
-                    ego_sectors=config.ego_sectors)
+                    ego_sectors=config.ego_sectors, target_memory=config.target_memory)
     network = NetworkConfig.from_spec(spec, use_san=config.algo != "td3", cnn=config.cnn, san=san)
     base = {"network": dataclasses.asdict(network), "gamma": config.gamma, "n_step": config.n_step, "seed": config.seed}
     return build_agent(config.algo, base)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from policy.replay_buffer import ReplayBuffer, dequantise_depth, quantise_depth
-from sim.observation import PROFILE_BINS, ObservationSpec, depth_profile
+from sim.observation import PROFILE_BINS, TARGET_MEMORY_FEATURES, ObservationSpec, depth_profile
 
 SPEC = ObservationSpec()
 H = SPEC.history_len
@@ -70,6 +70,7 @@ class FakeEnvStream:
             "action_history": action_history,
             "history_mask": mask,
             "depth_history": depth_history,
+            "target_memory": self.rng.uniform(-1, 1, TARGET_MEMORY_FEATURES).astype(np.float32),
         }
 
 
@@ -130,6 +131,7 @@ def assert_obs_matches(batch_obs: dict[str, np.ndarray], i: int, expected: dict[
     np.testing.assert_array_equal(batch_obs["action_history"][i], expected["action_history"])
     np.testing.assert_array_equal(batch_obs["history_mask"][i], expected["history_mask"])
     np.testing.assert_array_equal(batch_obs["depth_history"][i], expected["depth_history"])
+    np.testing.assert_array_equal(batch_obs["target_memory"][i], expected["target_memory"])
     np.testing.assert_array_equal(batch_obs["depth"][i], quantise_depth(expected["depth"], SPEC.depth_max_m))
 
 

@@ -181,6 +181,29 @@ def test_fine_tune_acts_with_the_policy_and_warms_the_critic_up(tmp_path):
     assert all(torch.equal(v, reference[k]) for k, v in anchored.agent.anchor.state_dict().items())
 
 
+def test_a_target_memory_student_fine_tunes_on_the_memory_the_env_gave(tmp_path):
+    """The replay buffer keeps each step's target memory, so TD3 trains a shipped-kind student on it."""
+    from policy.checkpoint import load_agent, save_policy
+    from policy.trainer import make_agent
+    from sim.observation import ObservationSpec
+
+    source = make_agent(TrainConfig(seed=7, ego_sectors=8, target_memory=True), ObservationSpec())
+    assert source.encoder.san.config.target_memory and source.encoder.san.config.depth_bins > 0
+    path = tmp_path / "student.pt"
+    save_policy(path, "san-td3", source)
+    with pytest.raises(ValueError, match="target_memory"):  # the student's network, not a plain one
+        Trainer(_config(total_steps=10, init_from=str(path)), tmp_path / "plain")
+    config = _config(total_steps=60, init_from=str(path), learning_starts=30, updates_per_step=1.0,
+                     ego_sectors=8, target_memory=True, anchor_weight=1.0)
+    trainer = Trainer(config, tmp_path / "run")
+    trainer.run(progress=False)
+    assert trainer.state.updates >= 20
+    batch = trainer.buffer.sample(64)
+    memory = batch["obs"]["target_memory"]
+    assert memory.shape == (64, 4) and np.abs(memory).sum() > 0, "the env's target memory, not zeros"
+    assert load_agent(tmp_path / "run" / "policy.pt")[1].encoder.san.config.target_memory
+
+
 def test_extra_scenarios_are_mixed_in_and_leave_the_curriculum_window_alone(tmp_path):
     import csv
 
