@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Train the shipped policy from scratch on this machine (the README's reproduction command) and report the
-# wall-clock. Six distillation stages (DAgger), each continuing the last:
+# wall-clock. Eight distillation stages (DAgger), each continuing the last:
 #   1. the full-information teacher (14 rounds);
 #   2. the FOV-aware teacher: it plans only around obstacles the camera saw lately, where they stand, and
 #      keeps the way it turns, so the student can explain its labels from what it sees (5 rounds);
@@ -8,10 +8,12 @@
 #   4. + the target memory, where the target was last seen (7 rounds);
 #   5. + a teacher that searches as the student must until the robot has found the target (3 rounds);
 #   6. the search moves (drives to the target memory's waypoint in rooms, spins first in small arenas), with
-#      a wider gap and a longer obstacle memory for the teacher, the full teacher where obstacles cross (7 rounds).
-# The shipped checkpoint is stage 6's last round. Rounds, not hours, bound every stage but the first, so the
+#      a wider gap and a longer obstacle memory for the teacher, the full teacher where obstacles cross (7 rounds);
+#   7. twice the rollout steps per round (11 rounds);
+#   8. a cosine learning rate in each round, 2000 updates a round (6 rounds).
+# The shipped checkpoint is stage 8's last round. Rounds, not hours, bound every stage but the first, so the
 # recipe is the one that made the shipped checkpoint whatever the machine's speed.
-# Usage: scripts/train_shipped.sh [RUN_ROOT]    then: sanav eval-all --policy RUN_ROOT/stage6/policy.pt
+# Usage: scripts/train_shipped.sh [RUN_ROOT]    then: sanav eval-all --policy RUN_ROOT/stage8/policy.pt
 set -euo pipefail
 root=${1:-runs/shipped}
 cd "$(dirname "$0")/.."
@@ -29,4 +31,9 @@ sanav distill --run-dir "$root/stage5" --rounds 3 --seed 9 --init-from "$root/st
 sanav distill --run-dir "$root/stage6" --rounds 7 --seed 11 --init-from "$root/stage5/policy.pt" "${common[@]}" \
   --ego-memory --target-memory --teacher-search --teacher-search-mode auto --full-teacher-for-crossing \
   --teacher-gap 0.2 --teacher-memory 2.0 --eval-episodes 40
+late=(--beta 0.2,0.1 --fov-aware-teacher --ego-memory --target-memory --teacher-search --teacher-search-mode auto
+      --full-teacher-for-crossing --teacher-gap 0.2 --teacher-memory 2.0 --eval-episodes 40 --steps-per-round 24000)
+sanav distill --run-dir "$root/stage7" --rounds 11 --seed 13 --init-from "$root/stage6/policy.pt" "${late[@]}"
+sanav distill --run-dir "$root/stage8" --rounds 6 --seed 14 --init-from "$root/stage7/policy.pt" "${late[@]}" \
+  --updates-per-round 2000 --lr-schedule cosine
 echo "wall-clock: $(( ($(date +%s) - start) / 60 )) min on $(nproc) cores" | tee "$root/wall_clock.txt"
