@@ -214,6 +214,7 @@ class Dataset:
             "history_mask": np.zeros((n, 20), np.float32),
             "label": np.zeros((n, 2), np.float32),
             "weight": np.ones(n, np.float32),
+            "near": np.zeros(n, bool),
             "target_memory": np.zeros((n, TARGET_MEMORY_FEATURES), np.float32),
         }
         if self.profiles:
@@ -222,9 +223,10 @@ class Dataset:
             self.arrays["regret"] = np.zeros((n, *self.regret_grid), np.float16)
 
     def add(self, obs: dict[str, np.ndarray], label: np.ndarray, weight: float = 1.0,
-            regret: np.ndarray | None = None) -> None:
+            regret: np.ndarray | None = None, near: bool = False) -> None:
         i = self.cursor
         self.arrays["weight"][i] = weight
+        self.arrays["near"][i] = near
         if self.regret_grid is not None:
             self.arrays["regret"][i] = regret
         self.arrays["depth"][i] = quantise_depth(obs["depth"], self.depth_max_m)
@@ -245,16 +247,18 @@ class Dataset:
         if self.profiles:
             obs["depth_history"] = self.arrays["depth_history"][idx].astype(np.float32) / 255.0
         regret = self.arrays["regret"][idx].astype(np.float32) if self.regret_grid is not None else None
-        return Batch(obs, self.arrays["label"][idx], self.arrays["weight"][idx], regret)
+        return Batch(obs, self.arrays["label"][idx], self.arrays["weight"][idx], regret, self.arrays["near"][idx])
 
 
 class Batch(NamedTuple):
-    """Student observations, teacher actions, loss weights and (when kept) the teacher's regret grids."""
+    """Student observations, teacher actions, loss weights, (when kept) the teacher's regret grids, and which
+    samples were taken beside an obstacle."""
 
     obs: dict[str, np.ndarray]
     label: np.ndarray
     weight: np.ndarray
     regret: np.ndarray | None
+    near: np.ndarray
 
 
 def interpolate_regret(regret: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -327,6 +331,7 @@ class Distiller:
                             profiles=san is not None and san.config.depth_bins > 0,
                             regret_grid=self._regret_grid() if config.regret_weight else None)
         self.best = -1.0
+        self.loss_split = {"near": math.nan, "far": math.nan}
 
     def _regret_grid(self) -> tuple[int, int]:
         shapes = {(t.config.v_samples, t.config.w_samples) for t in self.teachers.values()}
@@ -354,7 +359,8 @@ class Distiller:
                     label, regret = teacher.act_with_regret(env.privileged_state())
                 else:
                     label, regret = teacher.act(env.privileged_state()), None
-                self.data.add(obs, label, self.sample_weight(env), regret)
+                near = env.world.gaps().obstacle < self.config.near_gap_m
+                self.data.add(obs, label, self.config.near_weight if near else 1.0, regret, near)
                 action = label if use_teacher else self.agent.act(obs)
                 obs, _r, terminated, truncated, info = env.step(action)
                 done += 1
@@ -363,14 +369,11 @@ class Distiller:
                     break
         return outcomes
 
-    def sample_weight(self, env) -> float:
-        """`near_weight` for a state within `near_gap_m` of an obstacle (the privileged gap), else 1."""
-        if self.config.near_weight == 1.0:
-            return 1.0  # the gap is not needed
-        return self.config.near_weight if env.world.gaps().obstacle < self.config.near_gap_m else 1.0
-
     def train(self, updates: int) -> float:
+        """`updates` cloning updates; returns the mean loss and keeps the mean squared error of the samples
+        beside an obstacle and of the rest in `loss_split`, so a run's log shows where the loss sits."""
         losses = []
+        split = np.zeros((2, 2))  # [near, far] x [sum of squared error, count]
         base_lrs = [group["lr"] for group in self.optimizer.param_groups]
         for k in range(updates):
             if self.config.lr_schedule == "cosine":
@@ -381,6 +384,9 @@ class Distiller:
             predicted = self.agent.actor(self.agent.encoder(obs_to_tensors(batch.obs)))
             target = self.scaler.to_normalised(torch.as_tensor(batch.label))
             per_sample = ((predicted - target) ** 2).mean(dim=-1)
+            squared = per_sample.detach().numpy()
+            split[0] += squared[batch.near].sum(), batch.near.sum()
+            split[1] += squared[~batch.near].sum(), (~batch.near).sum()
             if batch.regret is not None:
                 per_sample = per_sample + self.config.regret_weight * interpolate_regret(
                     torch.as_tensor(batch.regret), predicted)
@@ -393,6 +399,8 @@ class Distiller:
             losses.append(loss.item())
         for group, base in zip(self.optimizer.param_groups, base_lrs, strict=True):
             group["lr"] = base
+        self.loss_split = {name: float(total / count) if count else math.nan
+                           for name, (total, count) in zip(("near", "far"), split, strict=True)}
         # The TD3 targets start from the distilled networks, so a fine-tune begins consistent.
         self.agent.encoder_target.load_state_dict(self.agent.encoder.state_dict())
         self.agent.actor_target.load_state_dict(self.agent.actor.state_dict())
@@ -424,6 +432,7 @@ class Distiller:
             t2 = time.monotonic()
             success = self.evaluate()
             row = {"round": r, "beta": beta, "dataset": self.data.size, "bc_loss": loss,
+                   "bc_mse_near": self.loss_split["near"], "bc_mse_far": self.loss_split["far"],
                    "rollout_outcomes": json.dumps(outcomes), f"eval_success_{cfg.eval_scenario}": success,
                    "collect_s": round(t1 - t0, 1), "train_s": round(t2 - t1, 1),
                    "wall_clock_s": round(time.monotonic() - start, 1)}

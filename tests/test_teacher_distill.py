@@ -117,16 +117,23 @@ def test_samples_beside_an_obstacle_weigh_more_and_weight_one_is_plain_mse(tmp_p
     distiller = collected(tmp_path, "dynamic12", 150, beta=1.0, batch_size=32, near_weight=3.0)
     weights = distiller.data.arrays["weight"][: distiller.data.size]
     assert set(np.unique(weights)) <= {1.0, 3.0} and (weights == 3.0).any() and (weights == 1.0).any()
+    np.testing.assert_array_equal(weights == 3.0, distiller.data.arrays["near"][: distiller.data.size])
     # With every weight 1 the weighted loss is the mean squared error.
     distiller.data.arrays["weight"][:] = 1.0
     state = distiller.rng.bit_generator.state
-    obs, label, _, _ = distiller.data.sample(distiller.rng, 32)
+    batch = distiller.data.sample(distiller.rng, 32)
     with torch.no_grad():
-        expected = F.mse_loss(distiller.agent.actor(distiller.agent.encoder(obs_to_tensors(obs))),
-                              distiller.scaler.to_normalised(torch.as_tensor(label))).item()
+        predicted = distiller.agent.actor(distiller.agent.encoder(obs_to_tensors(batch.obs)))
+        target = distiller.scaler.to_normalised(torch.as_tensor(batch.label))
+        expected = F.mse_loss(predicted, target).item()
+        per_sample = ((predicted - target) ** 2).mean(dim=-1).numpy()
+    assert batch.near.any() and not batch.near.all()
     distiller.rng.bit_generator.state = state
     distiller.optimizer.param_groups[0]["lr"] = 0.0  # measure the loss, leave the student as it is
     assert distiller.train(1) == pytest.approx(expected, rel=1e-5)
+    # The log's split: the squared error of the samples beside an obstacle, and of the rest.
+    assert distiller.loss_split["near"] == pytest.approx(per_sample[batch.near].mean(), rel=1e-5)
+    assert distiller.loss_split["far"] == pytest.approx(per_sample[~batch.near].mean(), rel=1e-5)
 
 
 def test_a_cosine_round_anneals_every_rate_to_the_floor_and_restores_it(tmp_path) -> None:
