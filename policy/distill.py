@@ -97,6 +97,7 @@ class DistillConfig:
     """"cosine": each round's updates anneal every learning rate from its value to `lr_floor` of it (a warm
     restart per round), so each saved round sits at the bottom of a cycle, not at Adam's full step noise."""
     lr_floor: float = 0.05
+    """With "cosine": the share of each learning rate left at a round's last update."""
     profile_lr_scale: float = 10.0
     """A grown student's depth-memory embedding learns this many times faster than the rest: grown at zero into
     a student already fitted without it, at the common rate its weights stayed near zero."""

@@ -102,7 +102,7 @@ class TrainConfig:
         if self.algo not in ALGOS:
             raise ValueError(f"algo {self.algo!r}: expected one of {', '.join(ALGOS)}")
         if (self.depth_memory or self.ego_sectors or self.target_memory) and self.algo == "td3":
-            raise ValueError("depth_memory lives in the SAN's tokens; algo 'td3' has no SAN")
+            raise ValueError("depth_memory, ego_sectors and target_memory live in the SAN; algo 'td3' has no SAN")
         if self.algo == "dqn-san" and (self.critic_warmup_updates or self.freeze_encoder):
             raise ValueError("critic_warmup_updates and freeze_encoder are TD3 options; dqn-san has no actor")
         if self.anchor_weight and (self.algo == "dqn-san" or not self.init_from):

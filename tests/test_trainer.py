@@ -202,6 +202,8 @@ def test_a_target_memory_student_fine_tunes_on_the_memory_the_env_gave(tmp_path)
     memory = batch["obs"]["target_memory"]
     assert memory.shape == (64, 4) and np.abs(memory).sum() > 0, "the env's target memory, not zeros"
     assert load_agent(tmp_path / "run" / "policy.pt")[1].encoder.san.config.target_memory
+    with pytest.raises(ValueError, match="has no SAN"):
+        TrainConfig(algo="td3", target_memory=True)
 
 
 def test_extra_scenarios_are_mixed_in_and_leave_the_curriculum_window_alone(tmp_path):
