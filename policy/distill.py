@@ -352,7 +352,7 @@ class Distiller:
         while done < steps:
             name = self.config.scenarios[int(self.rng.integers(len(self.config.scenarios)))]
             env, teacher = self.envs[name], self.teachers[name]
-            obs, _ = env.reset(seed=int(self.rng.integers(1 << 31)))
+            obs, info = env.reset(seed=int(self.rng.integers(1 << 31)))
             teacher.reset()
             use_teacher = self.rng.random() < beta  # per-episode mixture keeps each rollout coherent
             while True:
@@ -360,7 +360,7 @@ class Distiller:
                     label, regret = teacher.act_with_regret(env.privileged_state())
                 else:
                     label, regret = teacher.act(env.privileged_state()), None
-                near = env.world.gaps().obstacle < self.config.near_gap_m
+                near = info["obstacle_gap_m"] < self.config.near_gap_m  # the gap the env's step measured
                 self.data.add(obs, label, self.config.near_weight if near else 1.0, regret, near)
                 action = label if use_teacher else self.agent.act(obs)
                 obs, _r, terminated, truncated, info = env.step(action)
