@@ -69,6 +69,9 @@ class DistillConfig:
     """The teacher's safety gap (`TeacherConfig.safety_gap_m`); None: its default."""
     teacher_memory_s: float | None = None
     """How long the FOV-aware teacher remembers an obstacle it saw (`TeacherConfig.memory_s`); None: its default."""
+    teacher_belief_mps: float | None = None
+    """The FOV-aware teacher plans obstacles out of view where they were last seen, with a berth growing at
+    this rate (`TeacherConfig.belief_spread_mps`); None: at their true places."""
     teacher_search: bool = False
     """The teacher searches for a target the robot has not found yet (`TeacherConfig.search_until_found`)."""
     teacher_search_mode: str = "spin"
@@ -116,7 +119,7 @@ class DistillConfig:
         if self.teacher_search_mode not in (*SEARCH_MODES, "auto"):
             raise ValueError(f"teacher_search_mode {self.teacher_search_mode!r}: expected one of "
                              f"{', '.join((*SEARCH_MODES, 'auto'))}")
-        for name in ("teacher_gap_m", "teacher_memory_s"):
+        for name in ("teacher_gap_m", "teacher_memory_s", "teacher_belief_mps"):
             value = getattr(self, name)
             if value is not None and not value > 0.0:
                 raise ValueError(f"{name} must be > 0, got {value}")
@@ -127,14 +130,16 @@ LARGE_ARENA_M = 6.0
 
 
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
-                memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None) -> PrivilegedTeacher:
+                memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
+                belief_spread_mps: float | None = None) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
     `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
     `full_for_crossing` keeps full information where obstacles cut across the path (crossing motions, or
     fast walkers), whose students lost most to the limited teacher. `safety_gap_m` and `memory_s`, when
     given, replace the planner's defaults; `search` makes it search for a target the robot has not found
-    yet (`TeacherConfig.search_until_found`).
+    yet (`TeacherConfig.search_until_found`); `belief_spread_mps` plans a limited teacher's obstacles out of
+    view where they were last seen (`TeacherConfig.belief_spread_mps`).
     """
     obstacles = env.scenario.obstacles
     fast = obstacles.speed_max_mps > 0.5
@@ -143,7 +148,8 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
     if fov_aware and not (full_for_crossing and crossing):
         # What one depth frame and the action history can explain: obstacles seen lately, where they stand
         # (not how they move, except for fast walkers, who must be led), and keeping the way it turns.
-        config = replace(config, fov_deg=env.camera.hfov_deg, use_velocity=fast, turn_consistency_weight=0.2)
+        config = replace(config, fov_deg=env.camera.hfov_deg, use_velocity=fast, turn_consistency_weight=0.2,
+                         belief_spread_mps=belief_spread_mps)
     if safety_gap_m is not None:
         config = replace(config, safety_gap_m=safety_gap_m)
     if memory_s is not None:
@@ -296,7 +302,8 @@ class Distiller:
         self.envs = {name: CrowdNavEnv(scenario=name) for name in config.scenarios}
         self.teachers = {name: teacher_for(env, config.fov_aware_teacher, config.full_teacher_for_crossing,
                                            config.teacher_gap_m, config.teacher_memory_s,
-                                           config.teacher_search and config.teacher_search_mode)
+                                           config.teacher_search and config.teacher_search_mode,
+                                           belief_spread_mps=config.teacher_belief_mps)
                          for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
         grown: set[str] = set()

@@ -64,10 +64,11 @@ class TeacherController:
     name = "teacher"
 
     def __init__(self, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
-                 memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None) -> None:
+                 memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
+                 belief_spread_mps: float | None = None) -> None:
         self.env = None
         self.teacher = None
-        self.settings = (fov_aware, full_for_crossing, safety_gap_m, memory_s, search, search_spin_s)
+        self.settings = (fov_aware, full_for_crossing, safety_gap_m, memory_s, search, search_spin_s, belief_spread_mps)
         self.name = "teacher-fov" if fov_aware else "teacher"
 
     def bind(self, env) -> None:
@@ -84,13 +85,14 @@ class TeacherController:
         return self.teacher.act(self.env.privileged_state())
 
 
-TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s", "spin": "search_spin_s"}
+TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s", "spin": "search_spin_s", "belief": "belief_spread_mps"}
 
 
 def parse_teacher_spec(spec: str) -> TeacherController:
-    """'teacher' or 'teacher-fov', optionally with ':gap=M,memory=S,crossing=full,search[=MODE],spin=S'
+    """'teacher' or 'teacher-fov', optionally with ':gap=M,memory=S,crossing=full,search[=MODE],spin=S,belief=V'
     (`sanav distill`'s --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search with
-    --teacher-search-mode; spin=S, how long spin_then_waypoint turns first, is for evaluation only)."""
+    --teacher-search-mode, --teacher-belief; spin=S, how long spin_then_waypoint turns first, is for
+    evaluation only)."""
     kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {"fov_aware": kind == "teacher-fov"}
     for item in filter(None, options.split(",")):
@@ -107,7 +109,7 @@ def parse_teacher_spec(spec: str) -> TeacherController:
             number = float("nan")
         if key not in TEACHER_OPTIONS or not number > 0.0:
             raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0), crossing=full, "
-                             f"search[={'|'.join((*SEARCH_MODES, 'auto'))}] or spin=S (> 0)")
+                             f"search[={'|'.join((*SEARCH_MODES, 'auto'))}], spin=S or belief=V (> 0)")
         kwargs[TEACHER_OPTIONS[key]] = number
     return TeacherController(**kwargs)
 

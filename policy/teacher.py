@@ -38,6 +38,11 @@ class TeacherConfig:
     behaviour cloning averages them into mush; limiting the teacher to the camera's view keeps them imitable.
     """
     memory_s: float = 1.5
+    belief_spread_mps: float | None = None
+    """With `fov_deg`: when set, an obstacle out of view is planned around where the camera last saw it, its
+    berth widened by this many m for every second since, instead of at its true place. The student's memory
+    holds only where things were; a teacher that follows a walker after it left the view gives labels the
+    student cannot explain, and one that forgets the spread steers as close past it as if it stood still."""
     view_range_m: float = 8.0
     turn_consistency_weight: float = 0.0
     """Penalty on turning differently from the robot's present yaw rate (per full range of w). Where two ways
@@ -84,6 +89,7 @@ class PrivilegedTeacher:
     def reset(self) -> None:
         """Forget which obstacles were seen (only matters with `fov_deg`)."""
         self._last_seen_s: np.ndarray | None = None
+        self._seen_xy: np.ndarray | None = None
         self._clock_s = 0.0
 
     def visible_obstacles(self, state: dict[str, np.ndarray]) -> np.ndarray:
@@ -93,6 +99,7 @@ class PrivilegedTeacher:
             return np.ones(n, bool)
         if self._last_seen_s is None or len(self._last_seen_s) != n:
             self._last_seen_s = np.full(n, -np.inf)
+            self._seen_xy = np.array(state["obstacle_xy"], dtype=float)
             self._clock_s = 0.0
         x, y, yaw = state["robot_pose"]
         rel = state["obstacle_xy"] - np.array([x, y])
@@ -101,9 +108,25 @@ class PrivilegedTeacher:
         angular_radius = np.arctan2(self.obstacle_radius, np.maximum(dist, 1e-6))
         in_view = (np.abs(bearing) - angular_radius < np.radians(self.config.fov_deg) / 2) & (dist < self.config.view_range_m)
         self._last_seen_s[in_view] = self._clock_s
+        self._seen_xy[in_view] = state["obstacle_xy"][in_view]
         usable = self._clock_s - self._last_seen_s <= self.config.memory_s
         self._clock_s += CONTROL_PERIOD_S  # act() is called once per control tick
         return usable
+
+    def believed_obstacles(self, state: dict[str, np.ndarray], usable: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions, velocities and extra berth (m) to plan the `usable` obstacles with: the truth and no
+        extra, or, with `belief_spread_mps`, for those out of view where each was last seen, standing, with a
+        berth grown by the time since (the velocity of an obstacle out of view is unknown)."""
+        xy, vel = state["obstacle_xy"][usable], state["obstacle_vel"][usable]
+        spread = self.config.belief_spread_mps
+        if self.config.fov_deg is None or spread is None:
+            return xy, vel, np.zeros(len(xy))
+        # visible_obstacles has advanced the clock one tick past the sighting it just recorded.
+        age_s = np.round(self._clock_s - CONTROL_PERIOD_S - self._last_seen_s[usable], 6)
+        out_of_view = age_s > 0.0
+        return (np.where(out_of_view[:, None], self._seen_xy[usable], xy),
+                np.where(out_of_view[:, None], 0.0, vel), spread * age_s)
 
     def _rollout(self, pose: np.ndarray) -> np.ndarray:
         """(K, T, 2) robot positions for every candidate under constant (v, w) (exact unicycle arcs)."""
@@ -147,9 +170,10 @@ class PrivilegedTeacher:
         gap = np.full(path.shape[:2], np.inf)
         usable = self.visible_obstacles(state)
         if usable.any():
-            xy, vel = state["obstacle_xy"][usable], state["obstacle_vel"][usable] * float(cfg.use_velocity)
+            xy, vel, berth = self.believed_obstacles(state, usable)
+            vel = vel * float(cfg.use_velocity)
             future = xy[None, :, :] + self.times[:, None, None] * vel[None, :, :]
-            d = np.linalg.norm(path[:, :, None, :] - future[None], axis=-1)  # (K, T, N)
+            d = np.linalg.norm(path[:, :, None, :] - future[None], axis=-1) - berth  # (K, T, N)
             # Their velocities wander (Brownian): the further ahead, the wider the berth.
             gap = d.min(axis=2) - self.obstacle_radius - FOOTPRINT_RADIUS_M - cfg.uncertainty_mps * self.times[None, :]
         w = self.walls

@@ -193,14 +193,45 @@ def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval
     controller = make_controller("teacher-fov:gap=0.2,memory=2.0,crossing=full")
     controller.bind(env)
     assert controller.teacher.config == teacher_for(env, True, True, 0.2, 2.0).config
-    assert make_controller("teacher").settings == (False, False, None, None, False, None)
-    assert make_controller("teacher-fov:search").settings == (True, False, None, None, True, None)
-    assert make_controller("teacher-fov:search=auto,spin=3").settings == (True, False, None, None, "auto", 3.0)
-    for bad in ("teacher-fov:gap=0", "teacher-fov:memory=x", "teacher:speed=1", "teacher-fov:search=wander"):
+    assert make_controller("teacher").settings == (False, False, None, None, False, None, None)
+    assert make_controller("teacher-fov:search").settings == (True, False, None, None, True, None, None)
+    assert make_controller("teacher-fov:search=auto,spin=3").settings == (True, False, None, None, "auto", 3.0, None)
+    assert make_controller("teacher-fov:belief=0.2").settings == (True, False, None, None, False, None, 0.2)
+    assert teacher_for(env, True, belief_spread_mps=0.2).config.belief_spread_mps == 0.2
+    for bad in ("teacher-fov:gap=0", "teacher-fov:memory=x", "teacher:speed=1", "teacher-fov:search=wander",
+                "teacher-fov:belief=-1"):
         with pytest.raises(ValueError, match="teacher option"):
             parse_teacher_spec(bad)
     with pytest.raises(ValueError, match="teacher_gap_m"):
         DistillConfig(teacher_gap_m=-0.1)
+    with pytest.raises(ValueError, match="teacher_belief_mps"):
+        DistillConfig(teacher_belief_mps=0.0)
+
+
+def test_a_belief_teacher_plans_an_obstacle_out_of_view_where_it_was_last_seen() -> None:
+    spread = 0.2
+    believing = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=69.4, belief_spread_mps=spread))
+    knowing = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=69.4))
+    seen = state([[1.0, 0.0]], [[0.0, 0.5]])  # in the path, in view
+    gone = state([[1.0, 2.0]], [[0.0, 0.5]])  # it walked out of view to the left
+    usable = believing.visible_obstacles(seen)
+    xy, vel, berth = believing.believed_obstacles(seen, usable)
+    np.testing.assert_allclose(xy, [[1.0, 0.0]])
+    np.testing.assert_allclose(vel, [[0.0, 0.5]])
+    np.testing.assert_allclose(berth, [0.0])
+    knowing.act(seen)
+    for tick in range(1, 6):
+        usable = believing.visible_obstacles(gone)
+        xy, vel, berth = believing.believed_obstacles(gone, usable)
+        np.testing.assert_allclose(xy, [[1.0, 0.0]], err_msg="where it was last seen, not where it is")
+        np.testing.assert_allclose(vel, [[0.0, 0.0]])
+        np.testing.assert_allclose(berth, [spread * tick * CONTROL_PERIOD_S])
+    # The teacher that knows where it went drives straight at the target; the believing one steers round
+    # the place it last saw it.
+    believing.act(gone)
+    clear = PrivilegedTeacher(RADIUS, FAR_WALL).act(state([], []))
+    np.testing.assert_allclose(knowing.act(gone), clear)
+    assert not np.allclose(believing.act(gone), clear)
 
 
 def test_a_wider_gap_keeps_the_teacher_further_from_a_standing_obstacle() -> None:
