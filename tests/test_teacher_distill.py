@@ -251,6 +251,7 @@ def test_a_wider_gap_keeps_the_teacher_further_from_a_standing_obstacle() -> Non
 
 @pytest.mark.parametrize("argv, message", [
     (["distill", "--teacher-gap", "0"], "teacher_gap_m"),
+    (["distill", "--teacher-belief", "0"], "teacher_belief_mps"),
     (["eval", "--policy", "teacher-fov:gap=-1", "--episodes", "1"], "teacher option"),
 ])
 def test_bad_teacher_settings_are_refused_with_a_message(tmp_path, argv, message) -> None:
