@@ -117,7 +117,8 @@ class PrivilegedTeacher:
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions, velocities and extra berth (m) to plan the `usable` obstacles with: the truth and no
         extra, or, with `belief_spread_mps`, for those out of view where each was last seen, standing, with a
-        berth grown by the time since (the velocity of an obstacle out of view is unknown)."""
+        berth grown by the time since (the velocity of an obstacle out of view is unknown). Call it right
+        after `visible_obstacles` for the same tick, as `_score` does."""
         xy, vel = state["obstacle_xy"][usable], state["obstacle_vel"][usable]
         spread = self.config.belief_spread_mps
         if self.config.fov_deg is None or spread is None:
