@@ -16,6 +16,7 @@ import json
 import math
 import sys
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -23,7 +24,15 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from policy.checkpoint import save_policy
+from policy.checkpoint import (
+    FORMAT,
+    FORMAT_VERSION,
+    atomic_savez,
+    atomic_torch_save,
+    describe_mismatch,
+    save_policy,
+    versions,
+)
 from policy.networks import ActionScaler, obs_to_tensors
 from policy.replay_buffer import dequantise_depth, quantise_depth
 from policy.teacher import SEARCH_MODES, PrivilegedTeacher, TeacherConfig
@@ -104,6 +113,12 @@ class DistillConfig:
     profile_lr_scale: float = 10.0
     """A grown student's depth-memory embedding learns this many times faster than the rest: grown at zero into
     a student already fitted without it, at the common rate its weights stayed near zero."""
+    save_dataset: bool = True
+    """Write the aggregated dataset to the run folder after every round (`dataset.npz`, about 4.7 KB a sample,
+    up to 1.9 GB at the default capacity), so a resumed run continues with every label it had."""
+    dataset_from: str | None = None
+    """A `dataset.npz` of an earlier run (or its run folder): this run starts with its samples, the newest
+    `capacity` of them, so a continuation grows one dataset instead of starting afresh."""
 
     def __post_init__(self) -> None:
         if not self.near_weight > 0.0 or not self.near_gap_m > 0.0:
@@ -124,6 +139,12 @@ class DistillConfig:
             if value is not None and not value > 0.0:
                 raise ValueError(f"{name} must be > 0, got {value}")
 
+
+RESUMABLE_FIELDS = ("rounds", "hours", "num_threads")
+"""Settings a resumed run may change; every other one must match the run's checkpoint."""
+CHECKPOINT_FILE = "distill_checkpoint.pt"
+DATASET_FILE = "dataset.npz"
+DATASET_FORMAT_VERSION = 1
 
 LARGE_ARENA_M = 6.0
 """`teacher_for(search="auto")`: in arenas larger than this the searching teacher drives on at once."""
@@ -245,6 +266,55 @@ class Dataset:
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def save(self, path: Path, after_round: int) -> None:
+        """The filled part and the ring's write position, atomically (`atomic_savez`)."""
+        meta = {"version": DATASET_FORMAT_VERSION, "capacity": self.capacity, "size": self.size,
+                "cursor": self.cursor, "depth_hw": list(self.depth_hw), "depth_max_m": self.depth_max_m,
+                "after_round": after_round}
+        arrays = {key: value[:self.size] for key, value in self.arrays.items()}
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+        atomic_savez(path, arrays)
+
+    def load(self, path: Path, exact: bool) -> dict[str, Any]:
+        """Fill from a file `save` wrote; returns its meta. `exact` (a resume): the same ring, slot for slot,
+        so the run goes on as if never stopped. Otherwise (seeding a new run): its samples oldest first,
+        keeping the newest `capacity` of them. Refuses a file whose samples this dataset cannot hold."""
+        try:
+            return self._load(path, exact)
+        except (OSError, EOFError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+            raise ValueError(f"dataset {path}: not a dataset sanav wrote ({type(exc).__name__}: {exc})") from exc
+
+    def _load(self, path: Path, exact: bool) -> dict[str, Any]:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(bytes(data["meta"]).decode())
+            if meta.get("version") != DATASET_FORMAT_VERSION:
+                raise ValueError(f"dataset {path}: format {meta.get('version')}, expected {DATASET_FORMAT_VERSION}")
+            if tuple(meta["depth_hw"]) != tuple(self.depth_hw) or meta["depth_max_m"] != self.depth_max_m:
+                raise ValueError(f"dataset {path}: depth {tuple(meta['depth_hw'])} to {meta['depth_max_m']} m, "
+                                 f"this student's is {tuple(self.depth_hw)} to {self.depth_max_m} m")
+            missing = [key for key in self.arrays if key not in data.files]
+            if missing:
+                why = {"depth_history": "its student had no depth memory",
+                       "regret": "it was collected without --regret-weight"}
+                raise ValueError(f"dataset {path} lacks {', '.join(missing)} ("
+                                 + "; ".join(why.get(key, "an older format") for key in missing) + ")")
+            n = int(meta["size"])
+            if exact:
+                if meta["capacity"] != self.capacity:
+                    raise ValueError(f"dataset {path}: capacity {meta['capacity']}, this run's is {self.capacity}")
+                for key, array in self.arrays.items():
+                    array[:n] = data[key]
+                self.size, self.cursor = n, int(meta["cursor"])
+                return meta
+            # A full ring's oldest sample sits at its write position; a ring not yet full is in order already.
+            order = (np.arange(n) + int(meta["cursor"])) % n if n == meta["capacity"] and n else np.arange(n)
+            keep = order[-self.capacity:]
+            for key, array in self.arrays.items():
+                array[:len(keep)] = data[key][keep]
+            self.size = len(keep)
+            self.cursor = self.size % self.capacity
+        return meta
+
     def sample(self, rng: np.random.Generator, batch: int) -> Batch:
         """`batch` samples drawn uniformly."""
         idx = rng.integers(0, self.size, batch)
@@ -288,14 +358,17 @@ def interpolate_regret(regret: torch.Tensor, action: torch.Tensor) -> torch.Tens
 
 
 class Distiller:
-    """DAgger loop; writes `policy.pt`, `best_policy.pt`, `distill_log.csv` and `summary.json` to the run folder."""
+    """DAgger loop; writes `policy.pt`, `best_policy.pt`, `distill_log.csv` and `summary.json` to the run folder,
+    and after every round `distill_checkpoint.pt` (the student, its optimiser, the RNG states, the round) and
+    `dataset.npz`, from which `resume=True` continues as if the run had never stopped."""
 
-    def __init__(self, config: DistillConfig, run_dir: Path) -> None:
+    def __init__(self, config: DistillConfig, run_dir: Path, resume: bool = False) -> None:
         from policy.trainer import TrainConfig, make_agent
         from sim.env import CrowdNavEnv
 
         self.config = config
         self.run_dir = Path(run_dir)
+        saved = self._read_checkpoint() if resume else None
         self.run_dir.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(config.num_threads)
         self.rng = np.random.default_rng(config.seed)
@@ -307,7 +380,12 @@ class Distiller:
                          for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
         grown: set[str] = set()
-        if config.init_from:
+        if saved is not None:
+            from policy.checkpoint import load_agent
+
+            _algo, self.agent = load_agent(self.run_dir / CHECKPOINT_FILE)
+            grown = set(saved["grown"])
+        elif config.init_from:
             from policy.checkpoint import load_agent
 
             _algo, self.agent = load_agent(config.init_from)
@@ -338,8 +416,71 @@ class Distiller:
         self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m,
                             profiles=san is not None and san.config.depth_bins > 0,
                             regret_grid=self._regret_grid() if config.regret_weight else None)
+        self.grown = sorted(grown)
+        self.last_success = math.nan
         self.best = -1.0
+        self.next_round = 0
+        self.clock_s = 0.0
+        """Wall-clock of the run's earlier sessions (a resumed run's log counts on from it)."""
         self.loss_split = {"near": math.nan, "far": math.nan}
+        if saved is not None:
+            self._restore(saved)
+        elif config.dataset_from:
+            source = Path(config.dataset_from)
+            source = source / DATASET_FILE if source.is_dir() else source
+            if not source.is_file():
+                raise ValueError(f"dataset_from {config.dataset_from}: no {DATASET_FILE} there")
+            self.data.load(source, exact=False)
+
+    def _read_checkpoint(self) -> dict[str, Any]:
+        """The run's saved distillation state, refused if the run's settings changed (bar `RESUMABLE_FIELDS`)."""
+        path = self.run_dir / CHECKPOINT_FILE
+        if not path.is_file():
+            raise ValueError(f"resume: no {CHECKPOINT_FILE} in {self.run_dir} (a run from before resumable "
+                             "distillation, or one that never finished a round)")
+        try:
+            saved = torch.load(path, map_location="cpu", weights_only=False)["distill"]
+        except Exception as exc:  # torch raises many kinds for a file that is not a checkpoint
+            raise ValueError(f"resume: {path} is not a distillation checkpoint ({type(exc).__name__}: {exc})") from exc
+        mine = {k: v for k, v in asdict(self.config).items() if k not in RESUMABLE_FIELDS}
+        theirs = {k: saved["config"].get(k, v) for k, v in mine.items()}  # a field added since: its default
+        diff = describe_mismatch(json.loads(json.dumps(theirs)), json.loads(json.dumps(mine)))
+        if diff:
+            raise ValueError(f"resume: {path} was trained with other settings: " + "; ".join(
+                d.replace("checkpoint has", "the run has").replace("expected", "now") for d in diff))
+        return saved
+
+    def _restore(self, saved: dict[str, Any]) -> None:
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.rng.bit_generator.state = saved["rng"]["numpy"]
+        torch.set_rng_state(saved["rng"]["torch"])
+        self.best, self.next_round, self.clock_s = saved["best"], saved["next_round"], saved["wall_clock_s"]
+        path = self.run_dir / DATASET_FILE
+        if not path.is_file():
+            print(f"resume: no {DATASET_FILE} in {self.run_dir} (saved with save_dataset off): the dataset "
+                  "starts empty", file=sys.stderr)
+            return
+        meta = self.data.load(path, exact=True)
+        if meta["after_round"] != self.next_round - 1:
+            print(f"resume: {DATASET_FILE} is from round {meta['after_round']}, the checkpoint from round "
+                  f"{self.next_round - 1} (stopped between the two writes): going on with the dataset as it is",
+                  file=sys.stderr)
+
+    def _save_checkpoint(self, round_index: int, wall_clock_s: float) -> None:
+        """After round `round_index`: the dataset first, then the state that says which round it is."""
+        if self.config.save_dataset:
+            self.data.save(self.run_dir / DATASET_FILE, round_index)
+        state = self.agent.state_dict()
+        atomic_torch_save({
+            # A policy file too (`sanav eval --policy` reads it), with the loop's own state beside the weights.
+            "format": FORMAT, "format_version": FORMAT_VERSION, "algo": "san-td3", "config": state["config"],
+            "weights": {k: state[k] for k in ("encoder", "actor")}, "versions": versions(),
+            "extra": {"recipe": "dagger-distillation", "round": round_index},
+            "distill": {"config": asdict(self.config), "next_round": round_index + 1, "best": self.best,
+                        "wall_clock_s": wall_clock_s, "grown": self.grown,
+                        "optimizer": self.optimizer.state_dict(),
+                        "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()}},
+        }, self.run_dir / CHECKPOINT_FILE)
 
     def _regret_grid(self) -> tuple[int, int]:
         shapes = {(t.config.v_samples, t.config.w_samples) for t in self.teachers.values()}
@@ -425,38 +566,60 @@ class Distiller:
         return float(np.mean([o == "success" for o in outcomes]))
 
     def run(self) -> dict[str, Any]:
+        """Rounds from `next_round` until `rounds` or this session's `hours`; Ctrl-C keeps the last whole round."""
+        from tqdm import tqdm
+
         cfg = self.config
         start = time.monotonic()
         budget = cfg.hours * 3600 if cfg.hours else math.inf
         log_path = self.run_dir / "distill_log.csv"
-        for r in range(cfg.rounds):
-            if time.monotonic() - start > budget:
-                break
-            beta = self.beta(r)
-            t0 = time.monotonic()
-            outcomes = self.collect(cfg.steps_per_round, beta)
-            t1 = time.monotonic()
-            loss = self.train(cfg.updates_per_round)
-            t2 = time.monotonic()
-            success = self.evaluate()
-            row = {"round": r, "beta": beta, "dataset": self.data.size, "bc_loss": loss,
-                   "bc_mse_near": self.loss_split["near"], "bc_mse_far": self.loss_split["far"],
-                   "rollout_outcomes": json.dumps(outcomes), f"eval_success_{cfg.eval_scenario}": success,
-                   "collect_s": round(t1 - t0, 1), "train_s": round(t2 - t1, 1),
-                   "wall_clock_s": round(time.monotonic() - start, 1)}
-            new = not log_path.exists()
-            with log_path.open("a", newline="") as fh:
-                writer = csv.DictWriter(fh, fieldnames=list(row))
-                if new:
-                    writer.writeheader()
-                writer.writerow(row)
-            print(json.dumps(row), file=sys.stderr, flush=True)
-            extra = {"recipe": "dagger-distillation", "round": r, "eval_success": success,
-                     "wall_clock_s": time.monotonic() - start, "config": asdict(cfg)}
-            save_policy(self.run_dir / "policy.pt", "san-td3", self.agent, extra)
-            if success >= self.best:
-                self.best = success
-                save_policy(self.run_dir / "best_policy.pt", "san-td3", self.agent, extra)
-        summary = {"best_eval_success": self.best, "wall_clock_s": time.monotonic() - start, "dataset": self.data.size}
+        stopped_by = "rounds"
+        bar = tqdm(total=cfg.rounds, initial=self.next_round, unit="round", file=sys.stderr, desc="distill")
+        try:
+            for r in range(self.next_round, cfg.rounds):
+                if time.monotonic() - start > budget:
+                    stopped_by = "hours"
+                    break
+                self._round(r, start, log_path)
+                bar.update(1)
+                bar.set_postfix({f"eval_{cfg.eval_scenario}": f"{self.last_success:.2f}", "dataset": self.data.size})
+        except KeyboardInterrupt:
+            # Ctrl-C (or the CLI's SIGTERM) mid-round: the checkpoint of the last whole round stays.
+            stopped_by = "interrupted"
+        bar.close()
+        summary = {"best_eval_success": self.best, "wall_clock_s": self.clock_s + time.monotonic() - start,
+                   "dataset": self.data.size, "rounds_done": self.next_round, "stopped_by": stopped_by}
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+    def _round(self, r: int, start: float, log_path: Path) -> None:
+        """Collect, train, judge, log and checkpoint round `r`."""
+        cfg = self.config
+        beta = self.beta(r)
+        t0 = time.monotonic()
+        outcomes = self.collect(cfg.steps_per_round, beta)
+        t1 = time.monotonic()
+        loss = self.train(cfg.updates_per_round)
+        t2 = time.monotonic()
+        success = self.last_success = self.evaluate()
+        wall_clock_s = self.clock_s + time.monotonic() - start
+        row = {"round": r, "beta": beta, "dataset": self.data.size, "bc_loss": loss,
+               "bc_mse_near": self.loss_split["near"], "bc_mse_far": self.loss_split["far"],
+               "rollout_outcomes": json.dumps(outcomes), f"eval_success_{cfg.eval_scenario}": success,
+               "collect_s": round(t1 - t0, 1), "train_s": round(t2 - t1, 1),
+               "wall_clock_s": round(wall_clock_s, 1)}
+        new = not log_path.exists()
+        with log_path.open("a", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(row))
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+        extra = {"recipe": "dagger-distillation", "round": r, "eval_success": success,
+                 "wall_clock_s": wall_clock_s, "config": asdict(cfg)}
+        save_policy(self.run_dir / "policy.pt", "san-td3", self.agent, extra)
+        if success >= self.best:
+            self.best = success
+            save_policy(self.run_dir / "best_policy.pt", "san-td3", self.agent, extra)
+        self._save_checkpoint(r, wall_clock_s)
+        self.next_round = r + 1

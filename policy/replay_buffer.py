@@ -36,12 +36,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
+from policy.checkpoint import atomic_savez
 from sim.observation import (
     PROFILE_BINS,
     TARGET_FEATURES,
@@ -369,17 +369,7 @@ class ReplayBuffer:
         arrays = {name: getattr(self, name)[:rows] for name in self._ARRAYS}
         arrays.update({name: getattr(self, name) for name in self._STATE})
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_savez(path, arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ReplayBuffer:

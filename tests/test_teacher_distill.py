@@ -374,3 +374,87 @@ def test_auto_search_drives_on_in_rooms_and_finds_a_target_that_spinning_never_s
     assert not start["target_found"]
     assert run_episode(room, make_controller("teacher-fov:search"), 0, 0).outcome == "timeout"
     assert run_episode(room, make_controller("teacher-fov:search=auto"), 0, 0).outcome == "success"
+
+
+def _tiny(**changes) -> DistillConfig:
+    base = DistillConfig(scenarios=("static4",), rounds=2, steps_per_round=60, updates_per_round=3, batch_size=16,
+                         capacity=1000, eval_episodes=1, eval_scenario="static4", num_threads=1)
+    return dataclasses.replace(base, **changes)
+
+
+def test_a_resumed_distillation_ends_exactly_where_an_unbroken_one_does(tmp_path) -> None:
+    unbroken = Distiller(_tiny(), tmp_path / "unbroken")
+    unbroken.run()
+    first = Distiller(_tiny(rounds=1), tmp_path / "broken")
+    first.run()
+    for name in ("distill_checkpoint.pt", "dataset.npz"):
+        assert (tmp_path / "broken" / name).is_file()
+    resumed = Distiller(_tiny(), tmp_path / "broken", resume=True)
+    assert resumed.next_round == 1 and resumed.data.size == first.data.size
+    summary = resumed.run()
+    assert summary["rounds_done"] == 2 and summary["stopped_by"] == "rounds"
+    assert resumed.data.size == unbroken.data.size
+    for key, array in unbroken.data.arrays.items():
+        assert np.array_equal(array, resumed.data.arrays[key]), key
+    for a, b in zip(unbroken.agent.actor.parameters(), resumed.agent.actor.parameters(), strict=True):
+        assert torch.equal(a, b)
+    rows = (tmp_path / "broken" / "distill_log.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in rows] == ["round", "0", "1"], "the log goes on, one row a round"
+    # The checkpoint is a policy file too.
+    assert load_agent(tmp_path / "broken" / "distill_checkpoint.pt")[0] == "san-td3"
+
+
+def test_resume_refuses_changed_settings_and_a_folder_without_a_checkpoint(tmp_path) -> None:
+    Distiller(_tiny(rounds=1), tmp_path / "a").run()
+    with pytest.raises(ValueError, match="steps_per_round: the run has 60, now 99"):
+        Distiller(_tiny(steps_per_round=99), tmp_path / "a", resume=True)
+    with pytest.raises(ValueError, match="no distill_checkpoint.pt"):
+        Distiller(_tiny(), tmp_path / "empty", resume=True)
+    more = Distiller(_tiny(rounds=3, num_threads=2), tmp_path / "a", resume=True)  # rounds and threads may change
+    assert more.next_round == 1
+
+
+def test_dataset_from_starts_a_run_with_the_newest_samples_of_an_earlier_one(tmp_path) -> None:
+    earlier = Distiller(_tiny(rounds=1, capacity=50), tmp_path / "a")
+    earlier.run()  # 60 steps into 50 slots: the ring wrapped, its oldest sample sits at the write position
+    assert earlier.data.size == 50 and earlier.data.cursor != 0
+    chronological = (np.arange(50) + earlier.data.cursor) % 50
+    seeded = Distiller(_tiny(capacity=30, dataset_from=str(tmp_path / "a")), tmp_path / "b")
+    assert seeded.data.size == 30 and seeded.data.cursor == 0
+    newest = chronological[-30:]
+    for key in ("depth", "label", "target"):
+        assert np.array_equal(seeded.data.arrays[key][:30], earlier.data.arrays[key][newest]), key
+    roomy = Distiller(_tiny(capacity=200, dataset_from=str(tmp_path / "a" / "dataset.npz")), tmp_path / "c")
+    assert roomy.data.size == 50 and roomy.data.cursor == 50
+    assert np.array_equal(roomy.data.arrays["label"][:50], earlier.data.arrays["label"][chronological])
+
+
+def test_dataset_from_refuses_samples_the_student_cannot_use(tmp_path) -> None:
+    Distiller(_tiny(rounds=1), tmp_path / "plain").run()
+    with pytest.raises(ValueError, match="lacks depth_history .its student had no depth memory"):
+        Distiller(_tiny(depth_memory=True, dataset_from=str(tmp_path / "plain")), tmp_path / "b")
+    with pytest.raises(ValueError, match="no dataset.npz there"):
+        Distiller(_tiny(dataset_from=str(tmp_path / "nowhere")), tmp_path / "c")
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes((tmp_path / "plain" / "dataset.npz").read_bytes()[:5000])  # a copy cut short
+    with pytest.raises(ValueError, match="not a dataset sanav wrote"):
+        Distiller(_tiny(dataset_from=str(broken)), tmp_path / "d")
+    (tmp_path / "plain" / "distill_checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="is not a distillation checkpoint"):
+        Distiller(_tiny(), tmp_path / "plain", resume=True)
+
+
+def test_distill_cli_resumes_and_refuses_a_changed_run_with_a_message(tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from robot.cli import app
+
+    args = ["distill", "--run-dir", str(tmp_path / "run"), "--rounds", "1", "--steps-per-round", "40",
+            "--updates-per-round", "2", "--eval-episodes", "1", "--capacity", "500"]
+    runner = CliRunner()
+    assert runner.invoke(app, args).exit_code == 0
+    again = runner.invoke(app, [*args[:4], "2", *args[5:], "--resume"])
+    assert again.exit_code == 0, again.output
+    assert (tmp_path / "run" / "distill_log.csv").read_text().count("\n") == 3
+    changed = runner.invoke(app, [*args, "--seed", "5", "--resume"])
+    assert changed.exit_code == 2 and "seed: the run has 0, now 5" in changed.output
