@@ -11,7 +11,6 @@ The result is a `san-td3` policy checkpoint; `sanav train --init-from` can fine-
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import sys
@@ -594,6 +593,8 @@ class Distiller:
 
     def _round(self, r: int, start: float, log_path: Path) -> None:
         """Collect, train, judge, log and checkpoint round `r`."""
+        from policy.trainer import append_csv_row
+
         cfg = self.config
         beta = self.beta(r)
         t0 = time.monotonic()
@@ -608,12 +609,7 @@ class Distiller:
                "rollout_outcomes": json.dumps(outcomes), f"eval_success_{cfg.eval_scenario}": success,
                "collect_s": round(t1 - t0, 1), "train_s": round(t2 - t1, 1),
                "wall_clock_s": round(wall_clock_s, 1)}
-        new = not log_path.exists()
-        with log_path.open("a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(row))
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        append_csv_row(log_path, row)
         print(json.dumps(row), file=sys.stderr, flush=True)
         extra = {"recipe": "dagger-distillation", "round": r, "eval_success": success,
                  "wall_clock_s": wall_clock_s, "config": asdict(cfg)}

@@ -147,6 +147,16 @@ class TrainState:
     best_eval_success: float = -1.0
 
 
+def append_csv_row(path: Path, row: dict[str, Any]) -> None:
+    """One row of a run's log, the header first in a new file: a log that a kill leaves whole up to its last row."""
+    new = not path.exists()
+    with path.open("a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
 class Trainer:
     """Owns the env, agent, buffer and run folder; `run()` trains until steps or hours are spent."""
 
@@ -341,13 +351,7 @@ class Trainer:
 
     # -- logs and plots -----------------------------------------------------------------------------------
     def _log(self, kind: str, row: dict[str, Any]) -> None:
-        path = self.run_dir / f"{kind}_log.csv"
-        new = not path.exists()
-        with path.open("a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(row))
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+        append_csv_row(self.run_dir / f"{kind}_log.csv", row)
 
     def plot_curve(self) -> Path | None:
         return plot_learning_curve(self.run_dir, self.run_dir / "learning_curve.png")
