@@ -458,7 +458,10 @@ def plot_runs(runs: list[tuple[str, Path] | tuple[str, Path, float]], out: Path)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8))
+    # The right panel (training success against steps) only when an RL run has a training log to fill it.
+    with_rl = any((Path(run_dir) / "train_log.csv").is_file() for _label, run_dir, *_ in runs)
+    fig, axes = plt.subplots(1, 2 if with_rl else 1, figsize=(11 if with_rl else 6, 3.8), squeeze=False)
+    ax1, ax2 = axes[0, 0], (axes[0, 1] if with_rl else None)
     for label, run_dir, *shift in runs:
         run_dir = Path(run_dir)
         offset_min = float(shift[0]) if shift else 0.0
@@ -472,7 +475,7 @@ def plot_runs(runs: list[tuple[str, Path] | tuple[str, Path, float]], out: Path)
             ax1.plot([offset_min + float(r["wall_clock_s"]) / 60 for r in rounds], [float(r[key]) for r in rounds], "s-", ms=3,
                      label=f"{label} ({key.removeprefix('eval_success_')})")
         train = _read_csv(run_dir / "train_log.csv")
-        if train:
+        if train and ax2 is not None:
             steps = np.array([int(r["env_steps"]) for r in train]) if "env_steps" in train[0] else np.arange(len(train))
             success = np.array([r["outcome"] == "success" for r in train], float)
             k = max(1, min(100, len(train) // 10))
@@ -481,11 +484,12 @@ def plot_runs(runs: list[tuple[str, Path] | tuple[str, Path, float]], out: Path)
     ax1.set_ylabel("evaluated success rate")
     ax1.set_ylim(-0.02, 1.02)
     ax1.legend(fontsize=7)
-    ax2.set_xlabel("environment steps")
-    ax2.set_ylabel("training success (curriculum)")
-    ax2.set_ylim(-0.02, 1.02)
-    if ax2.lines:
-        ax2.legend(fontsize=7)
+    if ax2 is not None:
+        ax2.set_xlabel("environment steps")
+        ax2.set_ylabel("training success (curriculum)")
+        ax2.set_ylim(-0.02, 1.02)
+        if ax2.lines:
+            ax2.legend(fontsize=7)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

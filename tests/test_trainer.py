@@ -238,6 +238,11 @@ def test_plot_runs_draws_rl_and_distillation_logs(tmp_path):
     (dagger / "distill_log.csv").write_text("round,eval_success_dynamic12,wall_clock_s\n0,0.5,300\n1,0.7,600\n")
     out = plot_runs([("td3", rl), ("distilled", dagger)], tmp_path / "fig" / "runs.png")
     assert out.is_file() and out.stat().st_size > 10_000
+    import matplotlib.image
+
+    both = matplotlib.image.imread(out)
+    alone = matplotlib.image.imread(plot_runs([("distilled", dagger)], tmp_path / "fig" / "alone.png"))
+    assert alone.shape[1] < 0.7 * both.shape[1], "without an RL run the empty steps panel is left out"
 
 
 def test_sanav_train_saves_on_sigterm(tmp_path):
