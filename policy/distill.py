@@ -442,7 +442,8 @@ class Distiller:
         except Exception as exc:  # torch raises many kinds for a file that is not a checkpoint
             raise ValueError(f"resume: {path} is not a distillation checkpoint ({type(exc).__name__}: {exc})") from exc
         mine = {k: v for k, v in asdict(self.config).items() if k not in RESUMABLE_FIELDS}
-        theirs = {k: saved["config"].get(k, v) for k, v in mine.items()}  # a field added since: its default
+        defaults = asdict(DistillConfig())
+        theirs = {k: saved["config"].get(k, defaults[k]) for k in mine}  # a field added since: its default
         diff = describe_mismatch(json.loads(json.dumps(theirs)), json.loads(json.dumps(mine)))
         if diff:
             raise ValueError(f"resume: {path} was trained with other settings: " + "; ".join(

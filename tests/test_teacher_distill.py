@@ -412,6 +412,14 @@ def test_resume_refuses_changed_settings_and_a_folder_without_a_checkpoint(tmp_p
         Distiller(_tiny(), tmp_path / "empty", resume=True)
     more = Distiller(_tiny(rounds=3, num_threads=2), tmp_path / "a", resume=True)  # rounds and threads may change
     assert more.next_round == 1
+    # A checkpoint from before a setting existed was trained with that setting's default.
+    path = tmp_path / "a" / "distill_checkpoint.pt"
+    data = torch.load(path, weights_only=False)
+    del data["distill"]["config"]["near_weight"]
+    torch.save(data, path)
+    assert Distiller(_tiny(), tmp_path / "a", resume=True).next_round == 1
+    with pytest.raises(ValueError, match="near_weight: the run has 1.0, now 3.0"):
+        Distiller(_tiny(near_weight=3.0), tmp_path / "a", resume=True)
 
 
 def test_dataset_from_starts_a_run_with_the_newest_samples_of_an_earlier_one(tmp_path) -> None:
