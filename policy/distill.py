@@ -35,7 +35,7 @@ from policy.checkpoint import (
 from policy.networks import ActionScaler, obs_to_tensors
 from policy.replay_buffer import dequantise_depth, quantise_depth
 from policy.teacher import SEARCH_MODES, PrivilegedTeacher, TeacherConfig
-from sim.observation import PROFILE_BINS, TARGET_MEMORY_FEATURES
+from sim.observation import HIST_U, PROFILE_BINS, TARGET_MEMORY_FEATURES, TARGET_U
 
 DEFAULT_MIX = ("dynamic12", "dynamic8", "dynamic4", "static4", "crossing8", "crossing12", "room_static",
                "room_crossing", "room_toward")
@@ -112,6 +112,11 @@ class DistillConfig:
     profile_lr_scale: float = 10.0
     """A grown student's depth-memory embedding learns this many times faster than the rest: grown at zero into
     a student already fitted without it, at the common rate its weights stayed near zero."""
+    mirror_prob: float = 0.0
+    """Share of each batch seen mirrored left to right (`mirror_samples`), among the samples taken after the
+    target was found (0: off). The scenarios have no handedness but the search, which always turns left, so
+    the mirror doubles the states the student learns from; the search's own steps are left as they are. (The
+    D435 model's holes fall on one side of depth edges; in a mirrored frame they fall on the other.)"""
     save_dataset: bool = True
     """Write the aggregated dataset to the run folder after every round (`dataset.npz`, about 4.7 KB a sample,
     up to 1.9 GB at the default capacity), so a resumed run continues with every label it had."""
@@ -133,6 +138,8 @@ class DistillConfig:
         if self.teacher_search_mode not in (*SEARCH_MODES, "auto"):
             raise ValueError(f"teacher_search_mode {self.teacher_search_mode!r}: expected one of "
                              f"{', '.join((*SEARCH_MODES, 'auto'))}")
+        if not 0.0 <= self.mirror_prob <= 1.0:
+            raise ValueError(f"mirror_prob must be in [0, 1], got {self.mirror_prob}")
         for name in ("teacher_gap_m", "teacher_memory_s", "teacher_belief_mps"):
             value = getattr(self, name)
             if value is not None and not value > 0.0:
@@ -337,6 +344,26 @@ class Batch(NamedTuple):
     near: np.ndarray
 
 
+def mirror_samples(obs: dict[str, np.ndarray], label: np.ndarray, rows: np.ndarray,
+                   regret: np.ndarray | None = None) -> None:
+    """Mirror the batch rows `rows` left to right, in place: the world seen in a mirror, with the teacher's
+    command mirrored too. Depth columns and profile sectors reverse; image u, yaw rates and the target
+    memory's lateral offset change sign. The egocentric memory is rebuilt from the mirrored rows inside the
+    network, so it comes out mirrored as well (`tests/test_teacher_distill.py` checks it sector by sector)."""
+    if not rows.any():
+        return
+    obs["depth"][rows] = obs["depth"][rows][:, :, ::-1]
+    obs["target"][rows, TARGET_U] *= -1.0
+    obs["target_history"][rows, :, HIST_U] *= -1.0
+    obs["action_history"][rows, :, 1] *= -1.0
+    obs["target_memory"][rows, 2] *= -1.0  # [known, x, y, age] in the robot frame, y to the left
+    if "depth_history" in obs:
+        obs["depth_history"][rows] = obs["depth_history"][rows][:, :, ::-1]
+    label[rows, 1] *= -1.0
+    if regret is not None:  # (B, V, W) over commands from -1 to 1 in each: w reverses
+        regret[rows] = regret[rows][:, :, ::-1]
+
+
 def interpolate_regret(regret: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     """The regret of normalised commands (B, 2), bilinear on (B, V, W) grids spanning [-1, 1] in v and w.
 
@@ -530,6 +557,10 @@ class Distiller:
                 for group, base in zip(self.optimizer.param_groups, base_lrs, strict=True):
                     group["lr"] = base * factor
             batch = self.data.sample(self.rng, self.config.batch_size)
+            if self.config.mirror_prob:
+                found = batch.obs["target_memory"][:, 0] > 0.5  # the search turns one way by design
+                mirror_samples(batch.obs, batch.label,
+                               found & (self.rng.random(len(found)) < self.config.mirror_prob), batch.regret)
             predicted = self.agent.actor(self.agent.encoder(obs_to_tensors(batch.obs)))
             target = self.scaler.to_normalised(torch.as_tensor(batch.label))
             per_sample = ((predicted - target) ** 2).mean(dim=-1)

@@ -466,3 +466,57 @@ def test_distill_cli_resumes_and_refuses_a_changed_run_with_a_message(tmp_path) 
     assert (tmp_path / "run" / "distill_log.csv").read_text().count("\n") == 3
     changed = runner.invoke(app, [*args, "--seed", "5", "--resume"])
     assert changed.exit_code == 2 and "seed: the run has 0, now 5" in changed.output
+
+
+def test_a_mirrored_sample_is_the_world_in_a_mirror_and_its_egocentric_map_mirrors_too() -> None:
+    from policy.distill import mirror_samples
+    from policy.ego_memory import EGO_SECTORS, egocentric_memory
+    from sim.env import CrowdNavEnv
+
+    env = CrowdNavEnv(scenario="static4")
+    obs, _info = env.reset(seed=3)
+    rows = []
+    for k in range(25):  # turning and creeping, so the dead reckoning has an arc to carry the points along
+        obs, _r, terminated, truncated, _i = env.step(np.array([0.1, 0.8 if k % 10 < 6 else -0.5], np.float32))
+        assert not (terminated or truncated)
+        rows.append({key: np.array(value) for key, value in obs.items()})
+    batch = {key: np.stack([row[key] for row in rows[-4:]]) for key in rows[0]}
+    batch["target_memory"][:, 0] = 1.0
+    batch["target_memory"][:, 2] = [0.3, -0.1, 0.0, 0.2]
+    original = {key: value.copy() for key, value in batch.items()}
+    label = np.array([[0.4, 1.0], [0.2, -0.5], [0.1, 0.0], [0.5, 0.3]], np.float32)
+    regret = np.arange(4 * 3 * 5, dtype=np.float32).reshape(4, 3, 5)
+    mirrored_rows = np.array([True, True, True, False])
+    mirror_samples(batch, label, mirrored_rows, regret)
+
+    assert np.array_equal(batch["depth"][0], original["depth"][0][:, ::-1])
+    assert batch["target"][1, 1] == -original["target"][1, 1] and batch["target"][1, 0] == original["target"][1, 0]
+    assert np.array_equal(batch["action_history"][2, :, 1], -original["action_history"][2, :, 1])
+    assert np.array_equal(batch["action_history"][2, :, 0], original["action_history"][2, :, 0])
+    assert batch["target_memory"][0, 2] == pytest.approx(-0.3) and batch["target_memory"][0, 1] == original["target_memory"][0, 1]
+    assert label[0].tolist() == [pytest.approx(0.4), pytest.approx(-1.0)] and label[3].tolist() == [0.5, pytest.approx(0.3)]
+    assert np.array_equal(regret[1], np.arange(15, 30, dtype=np.float32).reshape(3, 5)[:, ::-1])
+    for key in batch:  # the row left alone is untouched
+        assert np.array_equal(batch[key][3], original[key][3]), key
+
+    def ego(b: dict[str, np.ndarray]) -> np.ndarray:
+        return egocentric_memory(torch.as_tensor(b["depth_history"]), torch.as_tensor(b["action_history"]),
+                                 torch.as_tensor(b["history_mask"])).numpy()
+
+    before, after = ego(original), ego(batch)
+    assert before[:3].max() > 0.3, "the robot saw something to remember"
+    reflected = (-np.arange(EGO_SECTORS)) % EGO_SECTORS  # sector k (anticlockwise from ahead) <-> sector -k
+    np.testing.assert_allclose(after[:3], before[:3][:, reflected], atol=1e-5)
+    mirror_samples(batch, label, mirrored_rows, regret)  # twice: the sample itself again
+    for key in batch:
+        assert np.array_equal(batch[key], original[key]), key
+
+
+def test_distill_mirrors_only_samples_taken_after_the_target_was_found(tmp_path) -> None:
+    with pytest.raises(ValueError, match="mirror_prob"):
+        _tiny(mirror_prob=1.5)
+    distiller = Distiller(_tiny(mirror_prob=1.0, depth_memory=True), tmp_path / "m")
+    distiller.collect(60, beta=1.0)
+    found = distiller.data.arrays["target_memory"][:distiller.data.size, 0] > 0.5
+    assert found.any() and (~found).any(), "the episodes searched before finding the target"
+    assert distiller.train(2) > 0.0
