@@ -14,12 +14,7 @@ args=(--run-dir "$run" --rounds 16 --seed "$seed" --steps-per-round 24000 --upda
       --lr-schedule cosine --beta 1.0,0.5,0.3,0.2,0.1 --fov-aware-teacher --full-teacher-for-crossing
       --teacher-gap 0.2 --teacher-memory 2.0 --teacher-search --teacher-search-mode auto --ego-memory
       --target-memory --eval-episodes 40 --num-threads 2)
-if [[ -f $run/summary.json ]] && ! grep -q '"stopped_by": "interrupted"' "$run/summary.json"; then
-  echo "$run: done"
-elif [[ -f $run/distill_checkpoint.pt ]]; then
-  sanav distill "${args[@]}" --resume
-else
-  sanav distill "${args[@]}"
-fi
+source scripts/distill_stage.sh
+distill_stage "${args[@]}"
 python3 -c 'import json, sys; print("wall-clock: %.0f min of training" % (json.load(open(sys.argv[1]))["wall_clock_s"] / 60))' \
   "$run/summary.json" | tee "$run/wall_clock.txt"

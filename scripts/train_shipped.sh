@@ -20,33 +20,24 @@ cd "$(dirname "$0")/.."
 sanav() { if [[ -x .venv/bin/sanav ]]; then .venv/bin/sanav "$@"; else command sanav "$@"; fi; }
 # A stage that finished is skipped and one that was stopped resumes from its last whole round, so the same
 # command continues the recipe after a kill or in a later session.
-distill() {
-  local dir=$2
-  if [[ -f $dir/summary.json ]] && ! grep -q '"stopped_by": "interrupted"' "$dir/summary.json"; then
-    echo "$dir: done, skipped"
-  elif [[ -f $dir/distill_checkpoint.pt ]]; then
-    sanav distill "$@" --resume
-  else
-    sanav distill "$@"
-  fi
-}
+source scripts/distill_stage.sh
 start=$(date +%s)
 common=(--beta 0.3,0.2,0.1 --fov-aware-teacher)
-distill --run-dir "$root/stage1" --rounds 14 --steps-per-round 10000 --updates-per-round 1500
-distill --run-dir "$root/stage2" --rounds 5 --seed 2 --init-from "$root/stage1/policy.pt" "${common[@]}"
-distill --run-dir "$root/stage3" --rounds 7 --seed 4 --init-from "$root/stage2/policy.pt" "${common[@]}" \
+distill_stage --run-dir "$root/stage1" --rounds 14 --steps-per-round 10000 --updates-per-round 1500
+distill_stage --run-dir "$root/stage2" --rounds 5 --seed 2 --init-from "$root/stage1/policy.pt" "${common[@]}"
+distill_stage --run-dir "$root/stage3" --rounds 7 --seed 4 --init-from "$root/stage2/policy.pt" "${common[@]}" \
   --ego-memory --eval-episodes 40
-distill --run-dir "$root/stage4" --rounds 7 --seed 8 --init-from "$root/stage3/policy.pt" "${common[@]}" \
+distill_stage --run-dir "$root/stage4" --rounds 7 --seed 8 --init-from "$root/stage3/policy.pt" "${common[@]}" \
   --ego-memory --target-memory --eval-episodes 40
-distill --run-dir "$root/stage5" --rounds 3 --seed 9 --init-from "$root/stage4/policy.pt" "${common[@]}" \
+distill_stage --run-dir "$root/stage5" --rounds 3 --seed 9 --init-from "$root/stage4/policy.pt" "${common[@]}" \
   --ego-memory --target-memory --teacher-search --eval-episodes 40
-distill --run-dir "$root/stage6" --rounds 7 --seed 11 --init-from "$root/stage5/policy.pt" "${common[@]}" \
+distill_stage --run-dir "$root/stage6" --rounds 7 --seed 11 --init-from "$root/stage5/policy.pt" "${common[@]}" \
   --ego-memory --target-memory --teacher-search --teacher-search-mode auto --full-teacher-for-crossing \
   --teacher-gap 0.2 --teacher-memory 2.0 --eval-episodes 40
 late=(--beta 0.2,0.1 --fov-aware-teacher --ego-memory --target-memory --teacher-search --teacher-search-mode auto
       --full-teacher-for-crossing --teacher-gap 0.2 --teacher-memory 2.0 --eval-episodes 40 --steps-per-round 24000)
-distill --run-dir "$root/stage7" --rounds 11 --seed 13 --init-from "$root/stage6/policy.pt" "${late[@]}"
-distill --run-dir "$root/stage8" --rounds 6 --seed 14 --init-from "$root/stage7/policy.pt" "${late[@]}" \
+distill_stage --run-dir "$root/stage7" --rounds 11 --seed 13 --init-from "$root/stage6/policy.pt" "${late[@]}"
+distill_stage --run-dir "$root/stage8" --rounds 6 --seed 14 --init-from "$root/stage7/policy.pt" "${late[@]}" \
   --updates-per-round 2000 --lr-schedule cosine
 # Training wall-clock summed over the stages' own clocks, which a resumed stage carries on.
 total=$(python3 -c 'import json, sys; print(round(sum(json.load(open(f))["wall_clock_s"] for f in sys.argv[1:]) / 60))' \

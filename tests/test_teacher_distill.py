@@ -520,3 +520,25 @@ def test_distill_mirrors_only_samples_taken_after_the_target_was_found(tmp_path)
     found = distiller.data.arrays["target_memory"][:distiller.data.size, 0] > 0.5
     assert found.any() and (~found).any(), "the episodes searched before finding the target"
     assert distiller.train(2) > 0.0
+
+
+def test_the_training_scripts_skip_a_finished_stage_and_resume_a_stopped_one(tmp_path) -> None:
+    import subprocess
+    from pathlib import Path
+
+    lib = Path(__file__).resolve().parents[1] / "scripts" / "distill_stage.sh"
+
+    def stage(run_dir: Path) -> str:
+        script = f'sanav() {{ echo "ran: $*"; }}; source {lib}; distill_stage --run-dir {run_dir} --rounds 3'
+        return subprocess.run(["bash", "-c", script], capture_output=True, text=True, check=True).stdout.strip()
+
+    fresh, stopped, interrupted, done = (tmp_path / name for name in ("fresh", "stopped", "interrupted", "done"))
+    for folder in (stopped, interrupted, done):
+        folder.mkdir()
+        (folder / "distill_checkpoint.pt").write_bytes(b"")
+    (interrupted / "summary.json").write_text('{"stopped_by": "interrupted"}')
+    (done / "summary.json").write_text('{"stopped_by": "rounds"}')
+    assert stage(fresh) == f"ran: distill --run-dir {fresh} --rounds 3"
+    assert stage(stopped) == f"ran: distill --run-dir {stopped} --rounds 3 --resume"
+    assert stage(interrupted) == f"ran: distill --run-dir {interrupted} --rounds 3 --resume"
+    assert stage(done) == f"{done}: done, skipped"
