@@ -68,8 +68,10 @@ def atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
         raise
 
 
-def save_policy(path: Path, algo: str, agent, extra: dict[str, Any] | None = None) -> None:
-    """The deployable part only (encoder + actor or Q-network) with its config: small, for shipping."""
+def save_policy(path: Path, algo: str, agent, extra: dict[str, Any] | None = None,
+                sections: dict[str, Any] | None = None) -> None:
+    """The deployable part only (encoder + actor or Q-network) with its config: small, for shipping.
+    `sections`: more top-level entries beside it (a training loop's own state), which loading ignores."""
     state = agent.state_dict()
     weights = {k: v for k, v in state.items() if k in ("encoder", "actor", "q_head")}
     atomic_torch_save(
@@ -81,6 +83,7 @@ def save_policy(path: Path, algo: str, agent, extra: dict[str, Any] | None = Non
             "weights": weights,
             "versions": versions(),
             "extra": extra or {},
+            **(sections or {}),
         },
         path,
     )

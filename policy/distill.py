@@ -23,15 +23,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from policy.checkpoint import (
-    FORMAT,
-    FORMAT_VERSION,
-    atomic_savez,
-    atomic_torch_save,
-    describe_mismatch,
-    save_policy,
-    versions,
-)
+from policy.checkpoint import atomic_savez, describe_mismatch, load_agent, save_policy
 from policy.networks import ActionScaler, obs_to_tensors
 from policy.replay_buffer import dequantise_depth, quantise_depth
 from policy.teacher import SEARCH_MODES, PrivilegedTeacher, TeacherConfig
@@ -344,6 +336,12 @@ class Batch(NamedTuple):
     near: np.ndarray
 
 
+def rows_to_mirror(target_memory: np.ndarray, prob: float, rng: np.random.Generator) -> np.ndarray:
+    """Which rows of a batch to mirror: each with probability `prob`, but only once the target was found
+    (`target_memory[:, 0]`); before that the search turns one way by design."""
+    return (target_memory[:, 0] > 0.5) & (rng.random(len(target_memory)) < prob)
+
+
 def mirror_samples(obs: dict[str, np.ndarray], label: np.ndarray, rows: np.ndarray,
                    regret: np.ndarray | None = None) -> None:
     """Mirror the batch rows `rows` left to right, in place: the world seen in a mirror, with the teacher's
@@ -407,13 +405,9 @@ class Distiller:
         first = next(iter(self.envs.values()))
         grown: set[str] = set()
         if saved is not None:
-            from policy.checkpoint import load_agent
-
             _algo, self.agent = load_agent(self.run_dir / CHECKPOINT_FILE)
             grown = set(saved["grown"])
         elif config.init_from:
-            from policy.checkpoint import load_agent
-
             _algo, self.agent = load_agent(config.init_from)
             san_config = self.agent.encoder.san.config
             if ((config.depth_memory and san_config.depth_bins == 0) or config.ego_sectors > san_config.ego_sectors
@@ -494,20 +488,16 @@ class Distiller:
                   file=sys.stderr)
 
     def _save_checkpoint(self, round_index: int, wall_clock_s: float) -> None:
-        """After round `round_index`: the dataset first, then the state that says which round it is."""
+        """After round `round_index`: the dataset first, then the state that says which round it is. The state
+        is a policy file too (`sanav eval --policy` reads it), the loop's own state beside the weights."""
         if self.config.save_dataset:
             self.data.save(self.run_dir / DATASET_FILE, round_index)
-        state = self.agent.state_dict()
-        atomic_torch_save({
-            # A policy file too (`sanav eval --policy` reads it), with the loop's own state beside the weights.
-            "format": FORMAT, "format_version": FORMAT_VERSION, "algo": "san-td3", "config": state["config"],
-            "weights": {k: state[k] for k in ("encoder", "actor")}, "versions": versions(),
-            "extra": {"recipe": "dagger-distillation", "round": round_index},
-            "distill": {"config": asdict(self.config), "next_round": round_index + 1, "best": self.best,
-                        "wall_clock_s": wall_clock_s, "grown": self.grown,
-                        "optimizer": self.optimizer.state_dict(),
-                        "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()}},
-        }, self.run_dir / CHECKPOINT_FILE)
+        save_policy(self.run_dir / CHECKPOINT_FILE, "san-td3", self.agent,
+                    {"recipe": "dagger-distillation", "round": round_index},
+                    sections={"distill": {
+                        "config": asdict(self.config), "next_round": round_index + 1, "best": self.best,
+                        "wall_clock_s": wall_clock_s, "grown": self.grown, "optimizer": self.optimizer.state_dict(),
+                        "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()}}})
 
     def _regret_grid(self) -> tuple[int, int]:
         shapes = {(t.config.v_samples, t.config.w_samples) for t in self.teachers.values()}
@@ -558,9 +548,9 @@ class Distiller:
                     group["lr"] = base * factor
             batch = self.data.sample(self.rng, self.config.batch_size)
             if self.config.mirror_prob:
-                found = batch.obs["target_memory"][:, 0] > 0.5  # the search turns one way by design
                 mirror_samples(batch.obs, batch.label,
-                               found & (self.rng.random(len(found)) < self.config.mirror_prob), batch.regret)
+                               rows_to_mirror(batch.obs["target_memory"], self.config.mirror_prob, self.rng),
+                               batch.regret)
             predicted = self.agent.actor(self.agent.encoder(obs_to_tensors(batch.obs)))
             target = self.scaler.to_normalised(torch.as_tensor(batch.label))
             per_sample = ((predicted - target) ** 2).mean(dim=-1)

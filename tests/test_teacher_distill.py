@@ -513,8 +513,19 @@ def test_a_mirrored_sample_is_the_world_in_a_mirror_and_its_egocentric_map_mirro
 
 
 def test_distill_mirrors_only_samples_taken_after_the_target_was_found(tmp_path) -> None:
+    from policy.distill import rows_to_mirror
+
     with pytest.raises(ValueError, match="mirror_prob"):
         _tiny(mirror_prob=1.5)
+    memory = np.zeros((4000, 4), np.float32)
+    memory[::2, 0] = 1.0  # every other sample after the first sighting
+    found = memory[:, 0] > 0.5
+    rng = np.random.default_rng(0)
+    assert np.array_equal(rows_to_mirror(memory, 1.0, rng), found)
+    assert not rows_to_mirror(memory, 0.0, rng).any()
+    half = rows_to_mirror(memory, 0.5, rng)
+    assert not (half & ~found).any(), "a search step is never mirrored"
+    assert 0.45 < half[found].mean() < 0.55
     distiller = Distiller(_tiny(mirror_prob=1.0, depth_memory=True), tmp_path / "m")
     distiller.collect(60, beta=1.0)
     found = distiller.data.arrays["target_memory"][:distiller.data.size, 0] > 0.5
