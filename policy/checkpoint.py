@@ -37,7 +37,10 @@ def versions() -> dict[str, str]:
 
 def network_config_from_dict(raw: dict[str, Any]) -> NetworkConfig:
     raw = dict(raw)
-    raw["san"] = SanConfig(**raw["san"])
+    san = dict(raw["san"])
+    if san.get("ego_sectors") and "ego_mirrored" not in san:
+        san["ego_mirrored"] = True  # saved before the map's side was mended: it was trained on the mirrored map
+    raw["san"] = SanConfig(**san)
     raw["depth_hw"] = tuple(raw["depth_hw"])
     return NetworkConfig(**raw)
 

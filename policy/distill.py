@@ -24,10 +24,11 @@ import numpy as np
 import torch
 
 from policy.checkpoint import atomic_savez, describe_mismatch, load_agent, save_policy
+from policy.ego_memory import EGO_STEPS
 from policy.networks import ActionScaler, obs_to_tensors
 from policy.replay_buffer import dequantise_depth, quantise_depth
 from policy.teacher import SEARCH_MODES, PrivilegedTeacher, TeacherConfig
-from sim.observation import HIST_U, PROFILE_BINS, TARGET_MEMORY_FEATURES, TARGET_U
+from sim.observation import HIST_U, HISTORY_LEN, PROFILE_BINS, TARGET_MEMORY_FEATURES, TARGET_U
 
 DEFAULT_MIX = ("dynamic12", "dynamic8", "dynamic4", "static4", "crossing8", "crossing12", "room_static",
                "room_crossing", "room_toward")
@@ -84,6 +85,10 @@ class DistillConfig:
     ego_sectors: int = 0
     """Directions of the egocentric memory (`policy.ego_memory`; implies the depth memory); with `init_from`
     a student without it is grown into one with it."""
+    ego_steps: int = EGO_STEPS
+    """Frames the egocentric memory remembers (`SanConfig.ego_steps`; at most the 20 of the history)."""
+    ego_recency: bool = False
+    """The egocentric memory also says how lately each direction was seen (`SanConfig.ego_recency`)."""
     target_memory: bool = False
     """The student also reads where the target was last seen (`sim.observation.TargetMemory`); with
     `init_from` a student without it is grown into one with it (implies the depth memory)."""
@@ -127,6 +132,10 @@ class DistillConfig:
             raise ValueError(f"lr_floor must be in [0, 1], got {self.lr_floor}")
         if self.ego_sectors < 0:
             raise ValueError(f"ego_sectors must be >= 0, got {self.ego_sectors}")
+        if not 1 <= self.ego_steps <= HISTORY_LEN:
+            raise ValueError(f"ego_steps must be in 1..{HISTORY_LEN} (the history's length), got {self.ego_steps}")
+        if (self.ego_recency or self.ego_steps != EGO_STEPS) and not self.ego_sectors:
+            raise ValueError("ego_steps and ego_recency shape the egocentric memory: they need ego_sectors (--ego-memory)")
         if self.teacher_search_mode not in (*SEARCH_MODES, "auto"):
             raise ValueError(f"teacher_search_mode {self.teacher_search_mode!r}: expected one of "
                              f"{', '.join((*SEARCH_MODES, 'auto'))}")
@@ -181,14 +190,16 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
 
-def grow_depth_memory(agent, ego_sectors: int = 0, target_memory: bool = False):
+def grow_depth_memory(agent, ego_sectors: int = 0, target_memory: bool = False, ego_steps: int | None = None,
+                      ego_recency: bool | None = None):
     """A copy of a san-td3 `agent` whose SAN also reads depth profiles, acting exactly as `agent` does.
 
     Every weight is copied; the SAN's profile embedding starts at zero, so the new inputs start with no
     effect and distillation teaches them what to mean (`profile_lr_scale` times faster than the rest). With
     `ego_sectors` the SAN also gets the egocentric memory's branch (`policy.ego_memory`), its output layer at
     zero for the same reason; with `target_memory` the target memory's branch, likewise. A student that has
-    the profiles already gets only what it lacks.
+    the profiles already gets only what it lacks. `ego_steps` and `ego_recency` shape a new egocentric
+    memory (None: the SAN's own settings).
     """
     from policy.checkpoint import build_agent
 
@@ -197,6 +208,9 @@ def grow_depth_memory(agent, ego_sectors: int = 0, target_memory: bool = False):
     network = dict(config["network"])
     network["san"] = {**network["san"], "depth_bins": PROFILE_BINS, "ego_sectors": ego_sectors,
                       "target_memory": target_memory or network["san"].get("target_memory", False)}
+    for name, value in (("ego_steps", ego_steps), ("ego_recency", ego_recency)):
+        if value is not None:
+            network["san"][name] = value
     config["network"] = network
     grown = build_agent("san-td3", config)
     encoder = {k: v.clone() for k, v in agent.encoder.state_dict().items()}
@@ -410,17 +424,23 @@ class Distiller:
         elif config.init_from:
             _algo, self.agent = load_agent(config.init_from)
             san_config = self.agent.encoder.san.config
+            if config.ego_sectors and san_config.ego_sectors:
+                for name in ("ego_steps", "ego_recency"):
+                    if getattr(config, name) != getattr(san_config, name):
+                        raise ValueError(f"{name}: the student of {config.init_from} has {getattr(san_config, name)}, "
+                                         f"asked for {getattr(config, name)}; an egocentric memory is not reshaped")
             if ((config.depth_memory and san_config.depth_bins == 0) or config.ego_sectors > san_config.ego_sectors
                     or (config.target_memory and not san_config.target_memory)):
                 before = {name for name, _ in self.agent.encoder.named_parameters()}
                 self.agent = grow_depth_memory(self.agent, max(config.ego_sectors, san_config.ego_sectors),
-                                               config.target_memory)
+                                               config.target_memory, config.ego_steps, config.ego_recency)
                 grown = {name for name, _ in self.agent.encoder.named_parameters()} - before
         else:
             train_config = TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn,
                                        depth_memory=config.depth_memory or config.ego_sectors > 0
                                        or config.target_memory,
-                                       ego_sectors=config.ego_sectors)
+                                       ego_sectors=config.ego_sectors, ego_steps=config.ego_steps,
+                                       ego_recency=config.ego_recency)
             self.agent = make_agent(train_config, first.spec_obs)
             if config.target_memory:  # grown on at zero, as the staged runs grew it
                 self.agent = grow_depth_memory(self.agent, config.ego_sectors, target_memory=True)

@@ -25,7 +25,7 @@ from sim.observation import PROFILE_MAX_M
 EGO_SECTORS = 36
 """10 degree directions round the robot: a 0.05 m cylinder at 0.5 m spans about 11 degrees."""
 EGO_STEPS = 15
-"""1.5 s of frames, as long as the FOV-aware teacher remembers an obstacle."""
+"""1.5 s of frames, as long as the FOV-aware teacher remembers an obstacle (the shipped policy's)."""
 
 
 def sector_bearings(profile_bins: int, image_width: int = 80, hfov_deg: float | None = None) -> torch.Tensor:
@@ -45,8 +45,19 @@ def egocentric_memory(
     steps: int = EGO_STEPS,
     tan_bearing: torch.Tensor | None = None,
     period_s: float = CONTROL_PERIOD_S,
+    recency: bool = False,
+    mirrored: bool = False,
 ) -> torch.Tensor:
     """(B, T, P) nearness profiles, (B, T, 2) raw [v, w] actions, (B, T) 0/1 mask -> (B, sectors) nearness.
+
+    With `recency`, (B, 2 * sectors): the nearness map, then how lately something was seen in each direction
+    (1: in the present frame, 1/steps: in the oldest remembered one, 0: not at all). The nearest-point map
+    alone smears a moving obstacle into a trail with no direction; the recency along the trail says which
+    end it is at now, and so which way it is going.
+
+    `mirrored` rebuilds the map the shipped policy was trained on, which put each profile sector on the wrong
+    side of the optical axis (a sign slip: image column 0 is on the left, and it was placed on the right);
+    only so that policy acts as it was trained. A new map is never mirrored.
 
     Row k's action is the one taken just before frame k (the env's and the policy service's order), so a
     point of frame k reaches the present frame through the actions of rows k+1 .. T-1. Sector 0 looks straight
@@ -71,7 +82,7 @@ def egocentric_memory(
     seen = (near > 0.0).to(near.dtype) * valid[:, -steps:, None]
     z = PROFILE_MAX_M * (1.0 - near)
     local_x = CAMERA_FORWARD_M + z
-    local_y = -z * tan_bearing
+    local_y = (-z if mirrored else z) * tan_bearing  # tan_bearing is left positive, as y is
     th = theta[:, -steps:, None]
     world_x = pos_x[:, -steps:, None] + torch.cos(th) * local_x - torch.sin(th) * local_y
     world_y = pos_y[:, -steps:, None] + torch.sin(th) * local_x + torch.cos(th) * local_y
@@ -87,4 +98,10 @@ def egocentric_memory(
     angles = torch.arange(sectors, dtype=x.dtype, device=x.device) * (2.0 * math.pi / sectors)
     cosine = (x[..., None] * torch.cos(angles) + y[..., None] * torch.sin(angles)) / distance[..., None]
     member = (cosine >= cosine.amax(dim=-1, keepdim=True)).to(x.dtype)
-    return (member * nearness[..., None]).amax(dim=1)
+    nearest = (member * nearness[..., None]).amax(dim=1)
+    if not recency:
+        return nearest
+    remembered = near.shape[1]
+    age_score = torch.arange(1, remembered + 1, dtype=x.dtype, device=x.device) / remembered
+    point_score = ((nearness > 0.0).to(x.dtype).view(batch, remembered, bins) * age_score[:, None]).reshape(batch, -1)
+    return torch.cat((nearest, (member * point_score[..., None]).amax(dim=1)), dim=1)

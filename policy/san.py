@@ -65,6 +65,13 @@ class SanConfig:
     """Directions of the egocentric memory built from those profiles and the actions (`policy.ego_memory`);
     0: none. Needs `depth_bins`."""
     ego_steps: int = EGO_STEPS
+    """Frames the egocentric memory remembers (at most `history_len`)."""
+    ego_recency: bool = False
+    """The egocentric memory also says how lately each direction was seen (`egocentric_memory(recency=True)`)."""
+    ego_mirrored: bool = False
+    """The shipped policy's egocentric map, with the sectors on the wrong side of the axis
+    (`egocentric_memory(mirrored=True)`); a saved SAN with an egocentric memory and no such setting has it
+    (`policy.checkpoint.network_config_from_dict`), so it acts as it was trained."""
     ego_hidden: int = 64
     target_memory: bool = False
     """Also read `obs["target_memory"]` (`sim.observation.TargetMemory`: where the target was last seen, in
@@ -120,7 +127,8 @@ class SelfAttentionNetwork(nn.Module):
         self.out_features = config.out_features
         # The egocentric memory's branch, added to the output (no bias: an empty map adds nothing), so a student
         # grown from one without it starts with `ego_out` at zero and acts as it did.
-        self.ego_embed = (nn.Sequential(nn.Linear(config.ego_sectors, config.ego_hidden), nn.ReLU())
+        ego_inputs = config.ego_sectors * (2 if config.ego_recency else 1)
+        self.ego_embed = (nn.Sequential(nn.Linear(ego_inputs, config.ego_hidden), nn.ReLU())
                           if config.ego_sectors else None)
         self.ego_out = nn.Linear(config.ego_hidden, config.out_features, bias=False) if config.ego_sectors else None
         if config.ego_sectors:
@@ -169,7 +177,8 @@ class SelfAttentionNetwork(nn.Module):
         features = self.out(self.norm_out(pooled))
         if self.ego_embed is not None:
             ego = egocentric_memory(depth_history, action_history, valid, self.config.ego_sectors,
-                                    self.config.ego_steps, self.ego_tan_bearing)
+                                    self.config.ego_steps, self.ego_tan_bearing, recency=self.config.ego_recency,
+                                    mirrored=self.config.ego_mirrored)
             features = features + self.ego_out(self.ego_embed(ego))
         if self.memory_embed is not None:
             if target_memory is None:

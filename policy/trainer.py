@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from policy.checkpoint import atomic_torch_save, build_agent, save_policy, versions
+from policy.ego_memory import EGO_STEPS
 from policy.networks import NetworkConfig
 from policy.replay_buffer import ReplayBuffer
 from policy.san import SanConfig
@@ -74,6 +75,10 @@ class TrainConfig:
     ego_sectors: int = 0
     """san-td3 / dqn-san: the SAN also reads an egocentric map of the last frames (`policy.ego_memory`, ours;
     implies depth_memory). 0: off."""
+    ego_steps: int = EGO_STEPS
+    """Frames the egocentric memory remembers (`SanConfig.ego_steps`)."""
+    ego_recency: bool = False
+    """The egocentric memory also says how lately each direction was seen (`SanConfig.ego_recency`)."""
     target_memory: bool = False
     """san-td3 / dqn-san: the SAN also reads the target memory (`sim.observation.TargetMemory`, ours; implies
     depth_memory), as the shipped policy does, so a TOML can fine-tune it."""
@@ -128,7 +133,8 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
 def make_agent(config: TrainConfig, spec):
     memory = config.depth_memory or config.ego_sectors > 0 or config.target_memory
     san = SanConfig(history_len=spec.history_len, depth_bins=PROFILE_BINS if memory else 0,
-                    ego_sectors=config.ego_sectors, target_memory=config.target_memory)
+                    ego_sectors=config.ego_sectors, ego_steps=config.ego_steps, ego_recency=config.ego_recency,
+                    target_memory=config.target_memory)
     network = NetworkConfig.from_spec(spec, use_san=config.algo != "td3", cnn=config.cnn, san=san)
     base = {"network": dataclasses.asdict(network), "gamma": config.gamma, "n_step": config.n_step, "seed": config.seed}
     return build_agent(config.algo, base)

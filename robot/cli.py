@@ -366,7 +366,9 @@ def distill(
     init_from: Annotated[Path | None, typer.Option(help="Start the student from this san-td3 checkpoint.")] = None,
     beta: Annotated[str | None, typer.Option(help="Teacher share per round, comma-separated (default 1,.5,.3,.2,.1).")] = None,
     depth_memory: Annotated[bool, typer.Option(help="The student's SAN also reads each step's depth profile (grown from --init-from).")] = False,
-    ego_memory: Annotated[bool, typer.Option(help="The student's SAN also reads an egocentric map of the last 1.5 s built from the profiles and its actions (implies --depth-memory).")] = False,
+    ego_memory: Annotated[bool, typer.Option(help="The student's SAN also reads an egocentric map of the last frames built from the profiles and its actions (implies --depth-memory).")] = False,
+    ego_steps: Annotated[int, typer.Option(help="With --ego-memory: frames it remembers, 1-20 (15: 1.5 s).")] = 15,
+    ego_recency: Annotated[bool, typer.Option(help="With --ego-memory: the map also says how lately each direction was seen.")] = False,
     target_memory: Annotated[bool, typer.Option(help="The student also reads where the target was last seen, carried by its actions (implies --depth-memory).")] = False,
     lr: Annotated[float, typer.Option(help="Adam learning rate of the student.")] = 3e-4,
     lr_schedule: Annotated[str, typer.Option(help="constant, or cosine: each round anneals the rate to 5 % of it, so every saved round ends a cycle.")] = "constant",
@@ -391,7 +393,8 @@ def distill(
                             teacher_memory_s=teacher_memory, teacher_belief_mps=teacher_belief,
                             teacher_search=teacher_search, teacher_search_mode=teacher_search_mode, init_from=str(init_from) if init_from else None,
                             depth_memory=depth_memory or ego_memory or target_memory, target_memory=target_memory,
-                            ego_sectors=EGO_SECTORS if ego_memory else 0, lr=lr, lr_schedule=lr_schedule, near_weight=near_weight, regret_weight=regret_weight,
+                            ego_sectors=EGO_SECTORS if ego_memory else 0, ego_steps=ego_steps, ego_recency=ego_recency,
+                            lr=lr, lr_schedule=lr_schedule, near_weight=near_weight, regret_weight=regret_weight,
                             eval_episodes=eval_episodes, capacity=capacity, save_dataset=save_dataset, mirror_prob=mirror,
                             dataset_from=str(dataset_from) if dataset_from else None, **extra)
         distiller = Distiller(cfg, run_dir, resume=resume)

@@ -102,3 +102,31 @@ def test_the_map_of_an_env_episode_matches_its_profiles_geometry() -> None:
     for sector in directions:
         bearing = (sector * 360 / EGO_SECTORS + 180) % 360 - 180
         assert abs(bearing) <= half_view
+
+
+def test_the_recency_map_says_which_end_of_a_moving_obstacles_trail_is_now() -> None:
+    # A point sweeping right to left across the view, one sector a frame, the robot still: the nearness
+    # map is one flat trail; the recency rises along it to 1 where the point is now.
+    profiles, actions, valid = _histories()
+    for age, column in enumerate(range(PROFILE_BINS)):  # column 0 is the leftmost sector
+        profiles[0, T - 1 - age, column] = _nearness(1.0)
+    plain = egocentric_memory(profiles, actions, valid)
+    both = egocentric_memory(profiles, actions, valid, recency=True)
+    nearness, recency = both[0, :EGO_SECTORS], both[0, EGO_SECTORS:]
+    assert torch.equal(nearness, plain[0]), "the first half is the plain map"
+    assert torch.equal(recency > 0, nearness > 0), "a direction has a recency exactly where something was seen"
+    trail = sorted(torch.nonzero(recency).flatten().tolist(), key=lambda s: (s * 360 / EGO_SECTORS + 180) % 360 - 180)
+    assert len(trail) >= 3
+    scores = [float(recency[s]) for s in trail]  # from right to left
+    assert scores == sorted(scores), "older to the right, newer to the left"
+    assert scores[-1] == pytest.approx(1.0) and scores[0] < 1.0
+    sector_now, _ = _sector_and_range(recency)
+    assert (sector_now * 360 / EGO_SECTORS + 180) % 360 - 180 > 0, "it is now on the left"
+
+
+def test_the_recency_of_the_oldest_remembered_frame_is_one_over_steps_and_older_frames_are_gone() -> None:
+    profiles, actions, valid = _histories()
+    profiles[0, T - 20, CENTRE_LEFT] = _nearness(1.0)
+    assert torch.count_nonzero(egocentric_memory(profiles, actions, valid, recency=True)) == 0, "15 frames kept"
+    recency = egocentric_memory(profiles, actions, valid, steps=20, recency=True)[0, EGO_SECTORS:]
+    assert float(recency.max()) == pytest.approx(1.0 / 20)
