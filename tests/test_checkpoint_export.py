@@ -113,3 +113,37 @@ def test_a_checkpoint_from_before_the_depth_memory_still_fits(policy_file, tmp_p
     torch.save(data, old)
     _algo, loaded = load_agent(old, expect_network=agent.encoder.config)
     assert loaded.encoder.san.config.depth_bins == 0
+
+
+def test_an_egocentric_student_saved_before_the_maps_side_was_mended_keeps_its_mirrored_map(tmp_path):
+    # The shipped policy was trained on a map with each sector on the wrong side; loaded, it must still get
+    # that map, while a new or newly grown egocentric memory gets the right one.
+    from policy.distill import grow_depth_memory
+    from sim.env import CrowdNavEnv
+
+    torch.set_num_threads(1)
+    fresh = make_agent(TrainConfig(algo="san-td3", seed=5, ego_sectors=36), ObservationSpec())
+    assert not fresh.encoder.san.config.ego_mirrored
+    assert not grow_depth_memory(make_agent(TrainConfig(algo="san-td3", seed=5), ObservationSpec()), 36) \
+        .encoder.san.config.ego_mirrored
+    with torch.no_grad():  # the branch must count, or both maps give one action
+        fresh.encoder.san.ego_out.weight.normal_(0.0, 0.5)
+    path = tmp_path / "new.pt"
+    save_policy(path, "san-td3", fresh)
+    data = torch.load(path, weights_only=False)
+    assert data["config"]["network"]["san"]["ego_mirrored"] is False
+    del data["config"]["network"]["san"]["ego_mirrored"]  # as every egocentric checkpoint written before it
+    old = tmp_path / "old.pt"
+    torch.save(data, old)
+    _algo, new_loaded = load_agent(path)
+    _algo, old_loaded = load_agent(old)
+    assert old_loaded.encoder.san.config.ego_mirrored and not new_loaded.encoder.san.config.ego_mirrored
+    env = CrowdNavEnv(scenario="static4")
+    obs, _ = env.reset(seed=2)
+    for _ in range(3):
+        obs, *_ = env.step(np.array([0.2, 0.5], np.float32))
+    env.close()
+    np.testing.assert_array_equal(new_loaded.act(obs), fresh.act(obs))
+    assert not np.allclose(old_loaded.act(obs), fresh.act(obs), atol=1e-4)
+    save_policy(tmp_path / "again.pt", "san-td3", old_loaded)  # re-saved, it says so and stays mirrored
+    assert load_agent(tmp_path / "again.pt")[1].encoder.san.config.ego_mirrored

@@ -130,3 +130,31 @@ def test_the_recency_of_the_oldest_remembered_frame_is_one_over_steps_and_older_
     assert torch.count_nonzero(egocentric_memory(profiles, actions, valid, recency=True)) == 0, "15 frames kept"
     recency = egocentric_memory(profiles, actions, valid, steps=20, recency=True)[0, EGO_SECTORS:]
     assert float(recency.max()) == pytest.approx(1.0 / 20)
+
+
+@pytest.mark.parametrize("seed", [2, 8])
+def test_an_obstacle_beside_the_axis_is_mapped_on_its_own_side(seed: int) -> None:
+    # Real frames, the robot still: static4 seed 2 has an obstacle 27 degrees left, seed 8 one 19 degrees
+    # right. The map's direction of the obstacle holds its near surface; the map the shipped policy was
+    # trained on (mirrored) puts it on the other side, where nothing as near stands.
+    from sim.env import CrowdNavEnv
+
+    env = CrowdNavEnv(scenario="static4")
+    obs, _ = env.reset(seed=seed)
+    for _ in range(3):
+        obs, *_ = env.step(np.array([0.0, 0.0], np.float32))
+    state = env.privileged_state()
+    radius = env.scenario.obstacles.radius_m
+    env.close()
+    x, y, yaw = state["robot_pose"]
+    offsets = state["obstacle_xy"] - np.array([x, y])
+    forward = offsets @ np.array([math.cos(yaw), math.sin(yaw)])
+    left = offsets @ np.array([-math.sin(yaw), math.cos(yaw)])
+    bearing = np.degrees(np.arctan2(left, forward))
+    distance = np.hypot(forward, left)
+    index = int(np.argmin(np.where((np.abs(bearing) > 10) & (np.abs(bearing) < 30), distance, np.inf)))
+    sector = round(float(bearing[index]) / (360 / EGO_SECTORS)) % EGO_SECTORS
+    histories = [torch.as_tensor(obs[k])[None] for k in ("depth_history", "action_history", "history_mask")]
+    surface = _nearness(float(distance[index]) - radius)
+    assert float(egocentric_memory(*histories)[0, sector]) == pytest.approx(surface, abs=0.05)
+    assert float(egocentric_memory(*histories, mirrored=True)[0, sector]) < surface - 0.1

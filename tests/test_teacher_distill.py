@@ -87,6 +87,21 @@ def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_awar
         assert resumed.train(2) > 0.0
 
 
+def test_a_student_with_a_longer_recency_map_trains_and_its_continuation_keeps_the_map(tmp_path) -> None:
+    config = DistillConfig(scenarios=("static4",), rounds=1, steps_per_round=60, updates_per_round=2,
+                           batch_size=16, capacity=1000, eval_episodes=1, eval_scenario="static4",
+                           num_threads=1, ego_sectors=36, ego_steps=20, ego_recency=True, depth_memory=True)
+    Distiller(config, tmp_path / "a").run()
+    _algo, student = load_agent(tmp_path / "a" / "policy.pt")
+    san = student.encoder.san.config
+    assert (san.ego_steps, san.ego_recency, san.ego_mirrored) == (20, True, False)
+    assert student.encoder.san.ego_embed[0].in_features == 72, "nearness and recency, 36 directions each"
+    again = dataclasses.replace(config, init_from=str(tmp_path / "a" / "policy.pt"))
+    assert Distiller(again, tmp_path / "b").agent.encoder.san.config == san
+    with pytest.raises(ValueError, match="ego_recency: the student of .* has True, asked for False"):
+        Distiller(dataclasses.replace(again, ego_recency=False), tmp_path / "c")
+
+
 def test_fov_aware_teacher_can_keep_full_information_where_obstacles_cross() -> None:
     from policy.distill import teacher_for
     from sim.env import CrowdNavEnv
@@ -252,6 +267,8 @@ def test_a_wider_gap_keeps_the_teacher_further_from_a_standing_obstacle() -> Non
 @pytest.mark.parametrize("argv, message", [
     (["distill", "--teacher-gap", "0"], "teacher_gap_m"),
     (["distill", "--teacher-belief", "0"], "teacher_belief_mps"),
+    (["distill", "--ego-memory", "--ego-steps", "21"], "ego_steps must be in 1..20"),
+    (["distill", "--ego-recency"], "they need ego_sectors"),
     (["eval", "--policy", "teacher-fov:gap=-1", "--episodes", "1"], "teacher option"),
 ])
 def test_bad_teacher_settings_are_refused_with_a_message(tmp_path, argv, message) -> None:
