@@ -147,3 +147,14 @@ def test_an_egocentric_student_saved_before_the_maps_side_was_mended_keeps_its_m
     assert not np.allclose(old_loaded.act(obs), fresh.act(obs), atol=1e-4)
     save_policy(tmp_path / "again.pt", "san-td3", old_loaded)  # re-saved, it says so and stays mirrored
     assert load_agent(tmp_path / "again.pt")[1].encoder.san.config.ego_mirrored
+
+
+def test_a_recency_map_student_exports_and_agrees_with_torch(tmp_path):
+    torch.set_num_threads(1)
+    agent = make_agent(TrainConfig(algo="san-td3", seed=6, ego_sectors=36, ego_steps=20, ego_recency=True),
+                       ObservationSpec())
+    with torch.no_grad():  # make the branch count, so a wrong map in the graph would show
+        agent.encoder.san.ego_out.weight.normal_(0.0, 0.5)
+    path = tmp_path / "recency.pt"
+    save_policy(path, "san-td3", agent)
+    assert compare_with_torch(path, export_onnx(path, tmp_path / "recency.onnx")) < 1e-4
