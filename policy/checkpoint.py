@@ -42,6 +42,7 @@ def network_config_from_dict(raw: dict[str, Any]) -> NetworkConfig:
         san["ego_mirrored"] = True  # saved before the map's side was mended: it was trained on the mirrored map
     raw["san"] = SanConfig(**san)
     raw["depth_hw"] = tuple(raw["depth_hw"])
+    raw["action_grid"] = tuple(raw.get("action_grid", (0, 0)))
     return NetworkConfig(**raw)
 
 

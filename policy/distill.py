@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from policy.checkpoint import atomic_savez, describe_mismatch, load_agent, save_policy
 from policy.ego_memory import EGO_STEPS
@@ -114,6 +115,11 @@ class DistillConfig:
     target was found (0: off). The scenarios have no handedness but the search, which always turns left, so
     the mirror doubles the states the student learns from; the search's own steps are left as they are. (The
     D435 model's holes fall on one side of depth edges; in a mirrored frame they fall on the other.)"""
+    grid_actions: bool = False
+    """The student's actor scores the teacher's grid of candidate commands and acts with the best
+    (`NetworkConfig.action_grid`), trained by cross-entropy on the teacher's pick instead of regression on
+    it. Near an obstacle the teacher's labels are mostly the grid's corners (full turn, or stop), and which
+    corner often depends on what the student cannot tell apart; regression lands between them."""
     save_dataset: bool = True
     """Write the aggregated dataset to the run folder after every round (`dataset.npz`, about 4.7 KB a sample,
     up to 1.9 GB at the default capacity), so a resumed run continues with every label it had."""
@@ -141,6 +147,9 @@ class DistillConfig:
                              f"{', '.join((*SEARCH_MODES, 'auto'))}")
         if not 0.0 <= self.mirror_prob <= 1.0:
             raise ValueError(f"mirror_prob must be in [0, 1], got {self.mirror_prob}")
+        if self.grid_actions and self.regret_weight:
+            raise ValueError("regret_weight interpolates a continuous command's regret; a grid actor (grid_actions) "
+                             "picks a command: use one or the other")
         for name in ("teacher_gap_m", "teacher_memory_s", "teacher_belief_mps"):
             value = getattr(self, name)
             if value is not None and not value > 0.0:
@@ -423,6 +432,10 @@ class Distiller:
             grown = set(saved["grown"])
         elif config.init_from:
             _algo, self.agent = load_agent(config.init_from)
+            if (self.agent.actor.grid != (0, 0)) != config.grid_actions:
+                raise ValueError(f"grid_actions: the student of {config.init_from} has an actor grid of "
+                                 f"{self.agent.actor.grid}, asked for {'a grid' if config.grid_actions else 'none'}; "
+                                 "an actor's head is not regrown")
             san_config = self.agent.encoder.san.config
             if config.ego_sectors and san_config.ego_sectors:
                 for name in ("ego_steps", "ego_recency"):
@@ -441,7 +454,8 @@ class Distiller:
                                        or config.target_memory,
                                        ego_sectors=config.ego_sectors, ego_steps=config.ego_steps,
                                        ego_recency=config.ego_recency)
-            self.agent = make_agent(train_config, first.spec_obs)
+            self.agent = make_agent(train_config, first.spec_obs, action_grid=self._teacher_grid()
+                                    if config.grid_actions else (0, 0))
             if config.target_memory:  # grown on at zero, as the staged runs grew it
                 self.agent = grow_depth_memory(self.agent, config.ego_sectors, target_memory=True)
         self.scaler = ActionScaler()
@@ -455,7 +469,7 @@ class Distiller:
         san = self.agent.encoder.san
         self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m,
                             profiles=san is not None and san.config.depth_bins > 0,
-                            regret_grid=self._regret_grid() if config.regret_weight else None)
+                            regret_grid=self._teacher_grid() if config.regret_weight else None)
         self.grown = sorted(grown)
         self.last_success = math.nan
         self.best = -1.0
@@ -519,10 +533,13 @@ class Distiller:
                         "wall_clock_s": wall_clock_s, "grown": self.grown, "optimizer": self.optimizer.state_dict(),
                         "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()}}})
 
-    def _regret_grid(self) -> tuple[int, int]:
+    def _teacher_grid(self) -> tuple[int, int]:
+        """The teachers' candidate grid (v, w samples), one for every scenario (the regret loss's and a grid
+        actor's shape)."""
         shapes = {(t.config.v_samples, t.config.w_samples) for t in self.teachers.values()}
         if len(shapes) != 1:
-            raise ValueError(f"the regret loss needs one candidate grid for every scenario's teacher, got {shapes}")
+            raise ValueError(f"the regret loss and a grid actor need one candidate grid for every scenario's "
+                             f"teacher, got {shapes}")
         return shapes.pop()
 
     def beta(self, round_index: int) -> float:
@@ -571,10 +588,17 @@ class Distiller:
                 mirror_samples(batch.obs, batch.label,
                                rows_to_mirror(batch.obs["target_memory"], self.config.mirror_prob, self.rng),
                                batch.regret)
-            predicted = self.agent.actor(self.agent.encoder(obs_to_tensors(batch.obs)))
+            features = self.agent.encoder(obs_to_tensors(batch.obs))
             target = self.scaler.to_normalised(torch.as_tensor(batch.label))
-            per_sample = ((predicted - target) ** 2).mean(dim=-1)
-            squared = per_sample.detach().numpy()
+            if self.config.grid_actions:
+                logits = self.agent.actor.logits(features)
+                per_sample = F.cross_entropy(logits, self.agent.actor.nearest_command(target), reduction="none")
+                with torch.no_grad():  # the log's squared error is of the command it acts with, as for regression
+                    squared = ((self.agent.actor.commands[logits.argmax(dim=-1)] - target) ** 2).mean(dim=-1).numpy()
+            else:
+                predicted = self.agent.actor(features)
+                per_sample = ((predicted - target) ** 2).mean(dim=-1)
+                squared = per_sample.detach().numpy()
             split[0] += squared[batch.near].sum(), batch.near.sum()
             split[1] += squared[~batch.near].sum(), (~batch.near).sum()
             if batch.regret is not None:

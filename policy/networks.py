@@ -42,10 +42,16 @@ class NetworkConfig:
     hidden: int = 256
     san: SanConfig = field(default_factory=SanConfig)
     channels_last: bool = True
+    action_grid: tuple[int, int] = (0, 0)
+    """(v, w) samples: the actor scores this grid of commands, the privileged teacher's own, and acts with the
+    best one (`Actor`); (0, 0): the TD3 actor's tanh output. A distilled student only: the pick has no gradient
+    for TD3's actor update."""
 
     def __post_init__(self) -> None:
         if self.use_san and self.san.history_len != self.history_len:
             raise ValueError(f"san.history_len {self.san.history_len} != history_len {self.history_len}")
+        if tuple(self.action_grid) != (0, 0) and min(self.action_grid) < 2:
+            raise ValueError(f"action_grid {tuple(self.action_grid)}: at least 2 samples of v and of w, or (0, 0)")
 
     @classmethod
     def from_spec(cls, spec: ObservationSpec, **overrides: object) -> NetworkConfig:
@@ -157,15 +163,44 @@ def mlp(in_features: int, hidden: int, out_features: int) -> nn.Sequential:
     )
 
 
-class Actor(nn.Module):
-    """Features -> normalised action in [-1, 1]^2 (tanh); `ActionScaler.to_raw` gives m/s and rad/s."""
+def command_grid(v_samples: int, w_samples: int) -> torch.Tensor:
+    """The privileged teacher's candidate commands (`PrivilegedTeacher`: v over [0, V_MAX], w over
+    [-W_MAX, W_MAX], v major), normalised: (v_samples * w_samples, 2)."""
+    v = torch.linspace(0.0, V_MAX_MPS, v_samples)
+    w = torch.linspace(-W_MAX_RADPS, W_MAX_RADPS, w_samples)
+    raw = torch.stack(torch.meshgrid(v, w, indexing="ij"), dim=-1).reshape(-1, ACTION_DIM)
+    return ActionScaler().to_normalised(raw)
 
-    def __init__(self, in_features: int, hidden: int):
+
+class Actor(nn.Module):
+    """Features -> normalised action in [-1, 1]^2; `ActionScaler.to_raw` gives m/s and rad/s.
+
+    By default the TD3 actor's tanh output. With a `grid` the head scores the teacher's candidate commands
+    and acts with the best: where the teacher turns left past an obstacle in some states and right in others
+    that look alike to the student, regression learns their average, straight on into it; a pick among
+    commands is one of them."""
+
+    def __init__(self, in_features: int, hidden: int, grid: tuple[int, int] = (0, 0)):
         super().__init__()
-        self.net = mlp(in_features, hidden, ACTION_DIM)
+        self.grid = tuple(grid)
+        if self.grid == (0, 0):
+            self.net = mlp(in_features, hidden, ACTION_DIM)
+        else:
+            self.register_buffer("commands", command_grid(*self.grid))
+            self.net = mlp(in_features, hidden, len(self.commands))
+
+    def logits(self, features: torch.Tensor) -> torch.Tensor:
+        """A grid actor's score of every command, (B, v_samples * w_samples)."""
+        return self.net(features)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(features))
+        if self.grid == (0, 0):
+            return torch.tanh(self.net(features))
+        return self.commands[self.net(features).argmax(dim=-1)]
+
+    def nearest_command(self, normalised: torch.Tensor) -> torch.Tensor:
+        """Index of the grid command nearest each normalised action (B, 2): a teacher label's class."""
+        return torch.cdist(normalised, self.commands).argmin(dim=-1)
 
 
 class TwinCritic(nn.Module):

@@ -96,7 +96,7 @@ class TD3Agent:
             torch.manual_seed(config.seed)
             self.encoder = Encoder(config.network).to(self.device)
             features = self.encoder.out_features
-            self.actor = Actor(features, config.network.hidden).to(self.device)
+            self.actor = Actor(features, config.network.hidden, config.network.action_grid).to(self.device)
             self.critic = TwinCritic(features, config.network.hidden).to(self.device)
         self.encoder_target = frozen_copy(self.encoder)
         self.actor_target = frozen_copy(self.actor)
@@ -172,6 +172,9 @@ class TD3Agent:
 
     def actor_update(self, features: torch.Tensor) -> dict[str, float]:
         """Step 3a: maximise Q1(f, actor(f)) over the actor head only; `features` come in detached."""
+        if self.actor.grid != (0, 0):
+            raise ValueError("a grid actor picks among commands, with no gradient for TD3's actor update; "
+                             "it is trained by distillation (sanav distill --grid-actions)")
         action = self.actor(features)
         q = self.critic.q1(features, action)
         if self.anchor is None:
