@@ -13,7 +13,7 @@ import torch
 from policy.checkpoint import CheckpointError, load_agent, save_policy
 from policy.distill import DistillConfig, Distiller
 from policy.export import compare_with_torch, export_onnx
-from policy.networks import ActionScaler, command_grid
+from policy.networks import ActionScaler, command_grid, obs_to_tensors
 from policy.teacher import PrivilegedTeacher
 from policy.trainer import TrainConfig, make_agent
 from sim.observation import ObservationSpec
@@ -45,7 +45,6 @@ def test_a_grid_student_learns_the_teachers_picks_and_acts_only_with_them(tmp_pa
 
     def agreement() -> float:
         with torch.no_grad():
-            from policy.networks import obs_to_tensors
             picks = actor.logits(distiller.agent.encoder(obs_to_tensors(batch.obs))).argmax(dim=-1)
         return float((picks == labels).float().mean())
 
