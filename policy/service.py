@@ -624,7 +624,8 @@ class PolicyServiceNode(Node):
             self._target.put(self._target_message(colour, out))
         values = self._debug_values(out, colour, depth, tick_ns, latency_ms, v, w)
         attention = () if out.attention is None else tuple(float(a) for a in out.attention)
-        self._debug.put(PolicyDebug(frame_id="policy", values=values, attention=attention,
+        # Stamped with the frame like the command, so a listener can pair the two (bench stack's safety hop).
+        self._debug.put(PolicyDebug(frame_id="policy", values=values, attention=attention, stamp_ns=colour.stamp_ns,
                                     text=f"{core.runner.name}: {'target' if out.detection else 'no target'}"))
 
     def _detect_early(self, core: PolicyCore) -> None:

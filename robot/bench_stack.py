@@ -40,8 +40,17 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
 
     seen: set[int] = set()
     stages: dict[str, list[float]] = {"world": [], "colour_out": [], "start": [], "render": [], "put": [], "camera": [],
-                                      "policy": [], "wait": [], "detect": [], "observe": [], "act": [], "early_detect": []}
-    policy_recv: dict[int, int] = {}
+                                      "policy": [], "wait": [], "detect": [], "observe": [], "act": [], "safety": [],
+                                      "early_detect": []}
+    # The safety hop: the proposal's publish time, as the policy timed it (its debug message, stamped with the
+    # same frame), to the safe command's first arrival here. Not the two topics' arrivals at this listener: those
+    # come within its own dispatch jitter of each other, in either order. Either message may come first.
+    published_ns: dict[int, int] = {}
+    safe_recv_ns: dict[int, int] = {}
+
+    def _bound(pending: dict[int, int]) -> None:
+        if len(pending) > 1000:
+            pending.pop(next(iter(pending)))
 
     def on_safe(msg: VelocityCommand) -> None:
         # The safety node repeats the newest passed command every 20 ms tick with the same frame stamp;
@@ -50,16 +59,16 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
             with lock:
                 seen.add(msg.stamp_ns)
                 safe_ms.append((msg.recv_ns - msg.stamp_ns) / 1e6)
-                proposed = policy_recv.pop(msg.stamp_ns, None)
-                if proposed is not None:
-                    stages.setdefault("safety", []).append((msg.recv_ns - proposed) / 1e6)
+                published = published_ns.pop(msg.stamp_ns, None)
+                if published is not None:
+                    stages["safety"].append((msg.recv_ns - published) / 1e6)
+                else:
+                    safe_recv_ns[msg.stamp_ns] = msg.recv_ns
+                    _bound(safe_recv_ns)
 
     def on_policy(msg: VelocityCommand) -> None:
         with lock:
             policy_ms.append((msg.recv_ns - msg.stamp_ns) / 1e6)
-            policy_recv[msg.stamp_ns] = msg.recv_ns
-            if len(policy_recv) > 1000:
-                policy_recv.pop(next(iter(policy_recv)))
 
     def on_debug(msg) -> None:
         values = msg.values
@@ -75,6 +84,14 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
                 stages["early_detect"].append(values.get("early_detect", 0.0))
                 for part in ("detect", "observe", "act"):
                     stages[part].append(values[f"{part}_ms"])
+                if msg.stamp_ns:
+                    published = msg.stamp_ns + int(values["latency_ms"] * 1e6)
+                    passed = safe_recv_ns.pop(msg.stamp_ns, None)
+                    if passed is not None:
+                        stages["safety"].append((passed - published) / 1e6)
+                    else:
+                        published_ns[msg.stamp_ns] = published
+                        _bound(published_ns)
 
     def on_world(msg) -> None:
         values = msg.values
