@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from policy.checkpoint import atomic_savez, describe_mismatch, load_agent, save_policy
-from policy.ego_memory import EGO_STEPS
+from policy.ego_memory import EGO_SECTORS, EGO_STEPS, surround_nearness
 from policy.networks import ActionScaler, obs_to_tensors
 from policy.replay_buffer import dequantise_depth, quantise_depth
 from policy.teacher import SEARCH_MODES, PrivilegedTeacher, TeacherConfig
@@ -120,6 +120,12 @@ class DistillConfig:
     (`NetworkConfig.action_grid`), trained by cross-entropy on the teacher's pick instead of regression on
     it. Near an obstacle the teacher's labels are mostly the grid's corners (full turn, or stop), and which
     corner often depends on what the student cannot tell apart; regression lands between them."""
+    surround_weight: float = 0.0
+    """Weight of an auxiliary loss (0: off, a training aid only): a linear readout of the student's features
+    predicts `policy.ego_memory.surround_nearness` of the obstacles its teacher plans round, where they are
+    now (`EGO_SECTORS` directions). Most collisions are with an obstacle that has just left the 69 degree view,
+    and a student with the egocentric map acts the same with the map zeroed: this asks its features to hold
+    what is round the robot. The readout is not part of the saved policy."""
     save_dataset: bool = True
     """Write the aggregated dataset to the run folder after every round (`dataset.npz`, about 4.7 KB a sample,
     up to 1.9 GB at the default capacity), so a resumed run continues with every label it had."""
@@ -132,6 +138,8 @@ class DistillConfig:
             raise ValueError(f"near_weight and near_gap_m must be > 0, got {self.near_weight} and {self.near_gap_m}")
         if not self.regret_weight >= 0.0:
             raise ValueError(f"regret_weight must be >= 0, got {self.regret_weight}")
+        if not self.surround_weight >= 0.0:
+            raise ValueError(f"surround_weight must be >= 0, got {self.surround_weight}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule {self.lr_schedule!r}: expected one of {', '.join(LR_SCHEDULES)}")
         if not 0.0 <= self.lr_floor <= 1.0:
@@ -248,6 +256,8 @@ class Dataset:
     """Keep the depth histories too (a student with a depth memory): 320 bytes a sample, else not stored."""
     regret_grid: tuple[int, int] | None = None
     """Keep the teacher's regret grid of this shape (`DistillConfig.regret_weight`), as float16."""
+    surround: bool = False
+    """Keep the surroundings' nearness (`DistillConfig.surround_weight`): 36 bytes a sample."""
     size: int = 0
     cursor: int = 0
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
@@ -270,9 +280,11 @@ class Dataset:
             self.arrays["depth_history"] = np.zeros((n, 20, PROFILE_BINS), np.uint8)
         if self.regret_grid is not None:
             self.arrays["regret"] = np.zeros((n, *self.regret_grid), np.float16)
+        if self.surround:
+            self.arrays["surround"] = np.zeros((n, EGO_SECTORS), np.uint8)
 
     def add(self, obs: dict[str, np.ndarray], label: np.ndarray, weight: float = 1.0,
-            regret: np.ndarray | None = None, near: bool = False) -> None:
+            regret: np.ndarray | None = None, near: bool = False, surround: np.ndarray | None = None) -> None:
         i = self.cursor
         self.arrays["weight"][i] = weight
         self.arrays["near"][i] = near
@@ -283,6 +295,8 @@ class Dataset:
             self.arrays[key][i] = obs[key]
         if self.profiles:
             self.arrays["depth_history"][i] = np.rint(obs["depth_history"] * 255.0)  # 1/255 of 3 m: 12 mm
+        if self.surround:
+            self.arrays["surround"][i] = np.rint(surround * 255.0)
         self.arrays["label"][i] = label
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
@@ -316,7 +330,8 @@ class Dataset:
             missing = [key for key in self.arrays if key not in data.files]
             if missing:
                 why = {"depth_history": "its student had no depth memory",
-                       "regret": "it was collected without --regret-weight"}
+                       "regret": "it was collected without --regret-weight",
+                       "surround": "it was collected without --surround-weight"}
                 raise ValueError(f"dataset {path} lacks {', '.join(missing)} ("
                                  + "; ".join(why.get(key, "an older format") for key in missing) + ")")
             n = int(meta["size"])
@@ -345,18 +360,21 @@ class Dataset:
         if self.profiles:
             obs["depth_history"] = self.arrays["depth_history"][idx].astype(np.float32) / 255.0
         regret = self.arrays["regret"][idx].astype(np.float32) if self.regret_grid is not None else None
-        return Batch(obs, self.arrays["label"][idx], self.arrays["weight"][idx], regret, self.arrays["near"][idx])
+        surround = self.arrays["surround"][idx].astype(np.float32) / 255.0 if self.surround else None
+        return Batch(obs, self.arrays["label"][idx], self.arrays["weight"][idx], regret, self.arrays["near"][idx],
+                     surround)
 
 
 class Batch(NamedTuple):
-    """Student observations, teacher actions, loss weights, (when kept) the teacher's regret grids, and which
-    samples were taken beside an obstacle."""
+    """Student observations, teacher actions, loss weights, (when kept) the teacher's regret grids, which
+    samples were taken beside an obstacle, and (when kept) the surroundings' nearness."""
 
     obs: dict[str, np.ndarray]
     label: np.ndarray
     weight: np.ndarray
     regret: np.ndarray | None
     near: np.ndarray
+    surround: np.ndarray | None = None
 
 
 def rows_to_mirror(target_memory: np.ndarray, prob: float, rng: np.random.Generator) -> np.ndarray:
@@ -366,7 +384,7 @@ def rows_to_mirror(target_memory: np.ndarray, prob: float, rng: np.random.Genera
 
 
 def mirror_samples(obs: dict[str, np.ndarray], label: np.ndarray, rows: np.ndarray,
-                   regret: np.ndarray | None = None) -> None:
+                   regret: np.ndarray | None = None, surround: np.ndarray | None = None) -> None:
     """Mirror the batch rows `rows` left to right, in place: the world seen in a mirror, with the teacher's
     command mirrored too. Depth columns and profile sectors reverse; image u, yaw rates and the target
     memory's lateral offset change sign. The egocentric memory is rebuilt from the mirrored rows inside the
@@ -383,6 +401,8 @@ def mirror_samples(obs: dict[str, np.ndarray], label: np.ndarray, rows: np.ndarr
     label[rows, 1] *= -1.0
     if regret is not None:  # (B, V, W) over commands from -1 to 1 in each: w reverses
         regret[rows] = regret[rows][:, :, ::-1]
+    if surround is not None:  # (B, sectors) anticlockwise from straight ahead: sector k becomes -k
+        surround[rows] = np.roll(surround[rows][:, ::-1], 1, axis=1)
 
 
 def interpolate_regret(regret: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -464,12 +484,18 @@ class Distiller:
         fresh = [p for name, p in self.agent.encoder.named_parameters() if name in grown]
         rest = [p for p in [*self.agent.encoder.parameters(), *self.agent.actor.parameters()]
                 if not any(p is q for q in fresh)]
+        # The auxiliary readout (`surround_weight`): trained with the student, kept in the run's checkpoint only.
+        self.surround_head = (torch.nn.Linear(self.agent.encoder.out_features, EGO_SECTORS)
+                              if config.surround_weight else None)
+        if self.surround_head is not None:
+            rest += list(self.surround_head.parameters())
         groups = [{"params": rest}] + ([{"params": fresh, "lr": config.lr * config.profile_lr_scale}] if fresh else [])
         self.optimizer = torch.optim.Adam(groups, lr=config.lr)
         san = self.agent.encoder.san
         self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m,
                             profiles=san is not None and san.config.depth_bins > 0,
-                            regret_grid=self._teacher_grid() if config.regret_weight else None)
+                            regret_grid=self._teacher_grid() if config.regret_weight else None,
+                            surround=self.surround_head is not None)
         self.grown = sorted(grown)
         self.last_success = math.nan
         self.best = -1.0
@@ -477,6 +503,7 @@ class Distiller:
         self.clock_s = 0.0
         """Wall-clock of the run's earlier sessions (a resumed run's log counts on from it)."""
         self.loss_split = {"near": math.nan, "far": math.nan}
+        self.surround_mse = math.nan
         if saved is not None:
             self._restore(saved)
         elif config.dataset_from:
@@ -506,6 +533,8 @@ class Distiller:
         return saved
 
     def _restore(self, saved: dict[str, Any]) -> None:
+        if self.surround_head is not None:
+            self.surround_head.load_state_dict(saved["surround_head"])
         self.optimizer.load_state_dict(saved["optimizer"])
         self.rng.bit_generator.state = saved["rng"]["numpy"]
         torch.set_rng_state(saved["rng"]["torch"])
@@ -531,6 +560,7 @@ class Distiller:
                     sections={"distill": {
                         "config": asdict(self.config), "next_round": round_index + 1, "best": self.best,
                         "wall_clock_s": wall_clock_s, "grown": self.grown, "optimizer": self.optimizer.state_dict(),
+                        "surround_head": None if self.surround_head is None else self.surround_head.state_dict(),
                         "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()}}})
 
     def _teacher_grid(self) -> tuple[int, int]:
@@ -563,7 +593,8 @@ class Distiller:
                 else:
                     label, regret = teacher.act(env.privileged_state()), None
                 near = info["obstacle_gap_m"] < self.config.near_gap_m  # the gap the env's step measured
-                self.data.add(obs, label, self.config.near_weight if near else 1.0, regret, near)
+                surround = self._surround(env, teacher) if self.surround_head is not None else None
+                self.data.add(obs, label, self.config.near_weight if near else 1.0, regret, near, surround)
                 action = label if use_teacher else self.agent.act(obs)
                 obs, _r, terminated, truncated, info = env.step(action)
                 done += 1
@@ -572,11 +603,19 @@ class Distiller:
                     break
         return outcomes
 
+    @staticmethod
+    def _surround(env, teacher: PrivilegedTeacher) -> np.ndarray:
+        """The surroundings' nearness of the obstacles the teacher just planned with, where they are now."""
+        obstacles = env.world.obstacle_xy
+        known = teacher.remembered_obstacles(len(obstacles))
+        return surround_nearness(env.world.robot_pose, obstacles[known], teacher.obstacle_radius)
+
     def train(self, updates: int) -> float:
         """`updates` cloning updates; returns the mean loss and keeps the mean squared error of the samples
         beside an obstacle and of the rest in `loss_split`, so a run's log shows where the loss sits."""
         losses = []
         split = np.zeros((2, 2))  # [near, far] x [sum of squared error, count]
+        surround_errors = []
         base_lrs = [group["lr"] for group in self.optimizer.param_groups]
         for k in range(updates):
             if self.config.lr_schedule == "cosine":
@@ -587,7 +626,7 @@ class Distiller:
             if self.config.mirror_prob:
                 mirror_samples(batch.obs, batch.label,
                                rows_to_mirror(batch.obs["target_memory"], self.config.mirror_prob, self.rng),
-                               batch.regret)
+                               batch.regret, batch.surround)
             features = self.agent.encoder(obs_to_tensors(batch.obs))
             target = self.scaler.to_normalised(torch.as_tensor(batch.label))
             if self.config.grid_actions:
@@ -604,6 +643,11 @@ class Distiller:
             if batch.regret is not None:
                 per_sample = per_sample + self.config.regret_weight * interpolate_regret(
                     torch.as_tensor(batch.regret), predicted)
+            if self.surround_head is not None:
+                surround_error = ((torch.sigmoid(self.surround_head(features)) - torch.as_tensor(batch.surround))
+                                  ** 2).mean(dim=-1)
+                surround_errors.append(surround_error.mean().item())
+                per_sample = per_sample + self.config.surround_weight * surround_error
             weight_t = torch.as_tensor(batch.weight)
             # Mean over the batch's weight, so near_weight = 1 is plain MSE and the step size does not grow.
             loss = per_sample.mul(weight_t).sum() / weight_t.sum()
@@ -615,6 +659,7 @@ class Distiller:
             group["lr"] = base
         self.loss_split = {name: float(total / count) if count else math.nan
                            for name, (total, count) in zip(("near", "far"), split, strict=True)}
+        self.surround_mse = float(np.mean(surround_errors)) if surround_errors else math.nan
         # The TD3 targets start from the distilled networks, so a fine-tune begins consistent.
         self.agent.encoder_target.load_state_dict(self.agent.encoder.state_dict())
         self.agent.actor_target.load_state_dict(self.agent.actor.state_dict())
@@ -672,6 +717,7 @@ class Distiller:
         wall_clock_s = self.clock_s + time.monotonic() - start
         row = {"round": r, "beta": beta, "dataset": self.data.size, "bc_loss": loss,
                "bc_mse_near": self.loss_split["near"], "bc_mse_far": self.loss_split["far"],
+               **({"surround_mse": self.surround_mse} if self.surround_head is not None else {}),
                "rollout_outcomes": json.dumps(outcomes), f"eval_success_{cfg.eval_scenario}": success,
                "collect_s": round(t1 - t0, 1), "train_s": round(t2 - t1, 1),
                "wall_clock_s": round(wall_clock_s, 1)}

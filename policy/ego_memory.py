@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S
@@ -105,3 +106,25 @@ def egocentric_memory(
     age_score = torch.arange(1, remembered + 1, dtype=x.dtype, device=x.device) / remembered
     point_score = ((nearness > 0.0).to(x.dtype).view(batch, remembered, bins) * age_score[:, None]).reshape(batch, -1)
     return torch.cat((nearest, (member * point_score[..., None]).amax(dim=1)), dim=1)
+
+
+def surround_nearness(robot_pose: np.ndarray, obstacle_xy: np.ndarray, radius_m: float,
+                      sectors: int = EGO_SECTORS) -> np.ndarray:
+    """(sectors,) nearness of the obstacles round the robot, in the egocentric map's directions (sector 0
+    straight ahead, anticlockwise; each obstacle in the sector nearest its bearing) and units (1 - range /
+    3 m, from the robot's centre to the obstacle's surface; 0 where none is within 3 m).
+
+    The ground truth a distilled student is asked to predict from its features (`DistillConfig.
+    surround_weight`): what its map would show if it remembered every obstacle the teacher plans round,
+    where each is now."""
+    out = np.zeros(sectors, np.float32)
+    if len(obstacle_xy) == 0:
+        return out
+    x, y, yaw = (float(v) for v in robot_pose)
+    rel = np.asarray(obstacle_xy, float) - (x, y)
+    surface = np.linalg.norm(rel, axis=1) - radius_m
+    nearness = np.clip(1.0 - surface / PROFILE_MAX_M, 0.0, 1.0)
+    bearing = np.arctan2(rel[:, 1], rel[:, 0]) - yaw
+    sector = np.rint(np.mod(bearing, 2.0 * math.pi) / (2.0 * math.pi / sectors)).astype(int) % sectors
+    np.maximum.at(out, sector, nearness.astype(np.float32))
+    return out

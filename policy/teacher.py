@@ -113,6 +113,16 @@ class PrivilegedTeacher:
         self._clock_s += CONTROL_PERIOD_S  # act() is called once per control tick
         return usable
 
+    def remembered_obstacles(self, count: int) -> np.ndarray:
+        """Boolean mask of the `count` obstacles the last `act` planned with (all, without `fov_deg`), without
+        advancing the memory's clock: what a student could know of from what it saw."""
+        if self.config.fov_deg is None:
+            return np.ones(count, bool)
+        if self._last_seen_s is None or len(self._last_seen_s) != count:
+            return np.zeros(count, bool)
+        # visible_obstacles has advanced the clock one tick past the sighting it just recorded.
+        return np.round(self._clock_s - CONTROL_PERIOD_S - self._last_seen_s, 6) <= self.config.memory_s
+
     def believed_obstacles(self, state: dict[str, np.ndarray], usable: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions, velocities and extra berth (m) to plan the `usable` obstacles with: the truth and no
