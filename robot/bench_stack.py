@@ -5,7 +5,8 @@ colour frame it came from, and the safety node stamps a command it passes with t
 the base's place then reads, for the first `cmd/safe` carrying each frame's stamp, the age of that picture.
 In the sim profile the frame's stamp is the world state it shows, so the world's render and depth model
 are part of the figure; on the robot the stamp is the camera's exposure time. Deadline share: the policy proposals published within one control period (0.1 s) of their frame. `stages_ms` splits the
-figure: camera (stamp to arrival at the policy), policy (arrival to proposal), safety (proposal to base); in
+figure: camera (stamp to arrival at the policy), policy (arrival to proposal), safety (the proposal's publish,
+as the policy timed it, to the safe command at the base); in
 the sim, world (stamp to the frame leaving the world node; `colour_out`: its colour half, sent first) and
 render (colour, depth model, serialising) say how much of the camera stage is the simulator's own.
 `early_detect_share`: the steps whose detector ran on the colour frame before the depth frame was in.
