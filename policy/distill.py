@@ -120,6 +120,9 @@ class DistillConfig:
     (`NetworkConfig.action_grid`), trained by cross-entropy on the teacher's pick instead of regression on
     it. Near an obstacle the teacher's labels are mostly the grid's corners (full turn, or stop), and which
     corner often depends on what the student cannot tell apart; regression lands between them."""
+    grid_without_stop: bool = False
+    """With `grid_actions`: the student never acts with the standing stop (`NetworkConfig.grid_without_stop`);
+    it is still trained on the teacher's stops."""
     surround_weight: float = 0.0
     """Weight of an auxiliary loss (0: off, a training aid only): a linear readout of the student's features
     predicts `policy.ego_memory.surround_nearness` of the obstacles its teacher plans round, where they are
@@ -138,6 +141,9 @@ class DistillConfig:
             raise ValueError(f"near_weight and near_gap_m must be > 0, got {self.near_weight} and {self.near_gap_m}")
         if not self.regret_weight >= 0.0:
             raise ValueError(f"regret_weight must be >= 0, got {self.regret_weight}")
+        if self.grid_without_stop and not self.grid_actions:
+            raise ValueError("grid_without_stop leaves the standing stop out of a grid actor's picks: it needs "
+                             "grid_actions (--grid-actions)")
         if not self.surround_weight >= 0.0:
             raise ValueError(f"surround_weight must be >= 0, got {self.surround_weight}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -452,9 +458,13 @@ class Distiller:
             grown = set(saved["grown"])
         elif config.init_from:
             _algo, self.agent = load_agent(config.init_from)
-            if (self.agent.actor.grid != (0, 0)) != config.grid_actions:
+            if ((self.agent.actor.grid != (0, 0)) != config.grid_actions
+                    or self.agent.encoder.config.grid_without_stop != config.grid_without_stop):
                 raise ValueError(f"grid_actions: the student of {config.init_from} has an actor grid of "
-                                 f"{self.agent.actor.grid}, asked for {'a grid' if config.grid_actions else 'none'}; "
+                                 f"{self.agent.actor.grid} (grid_without_stop "
+                                 f"{self.agent.encoder.config.grid_without_stop}), asked for "
+                                 f"{'a grid' if config.grid_actions else 'none'} (grid_without_stop "
+                                 f"{config.grid_without_stop}); "
                                  "an actor's head is not regrown")
             san_config = self.agent.encoder.san.config
             if config.ego_sectors and san_config.ego_sectors:
@@ -475,7 +485,7 @@ class Distiller:
                                        ego_sectors=config.ego_sectors, ego_steps=config.ego_steps,
                                        ego_recency=config.ego_recency)
             self.agent = make_agent(train_config, first.spec_obs, action_grid=self._teacher_grid()
-                                    if config.grid_actions else (0, 0))
+                                    if config.grid_actions else (0, 0), grid_without_stop=config.grid_without_stop)
             if config.target_memory:  # grown on at zero, as the staged runs grew it
                 self.agent = grow_depth_memory(self.agent, config.ego_sectors, target_memory=True)
         self.scaler = ActionScaler()

@@ -46,12 +46,18 @@ class NetworkConfig:
     """(v, w) samples: the actor scores this grid of commands, the privileged teacher's own, and acts with the
     best one (`Actor`); (0, 0): the TD3 actor's tanh output. A distilled student only: the pick has no gradient
     for TD3's actor update."""
+    grid_without_stop: bool = False
+    """A grid actor never acts with the standing stop (v = 0, w = 0), though it still scores it: the teacher's
+    planner stops where every command that gains ground is rejected, and a student that copies that stop
+    exactly sees itself stopped and stops again, for good (most of a grid student's room timeouts)."""
 
     def __post_init__(self) -> None:
         if self.use_san and self.san.history_len != self.history_len:
             raise ValueError(f"san.history_len {self.san.history_len} != history_len {self.history_len}")
         if tuple(self.action_grid) != (0, 0) and min(self.action_grid) < 2:
             raise ValueError(f"action_grid {tuple(self.action_grid)}: at least 2 samples of v and of w, or (0, 0)")
+        if self.grid_without_stop and tuple(self.action_grid) == (0, 0):
+            raise ValueError("grid_without_stop leaves a command out of a grid actor's picks: it needs an action_grid")
 
     @classmethod
     def from_spec(cls, spec: ObservationSpec, **overrides: object) -> NetworkConfig:
@@ -180,7 +186,7 @@ class Actor(nn.Module):
     that look alike to the student, regression learns their average, straight on into it; a pick among
     commands is one of them."""
 
-    def __init__(self, in_features: int, hidden: int, grid: tuple[int, int] = (0, 0)):
+    def __init__(self, in_features: int, hidden: int, grid: tuple[int, int] = (0, 0), without_stop: bool = False):
         super().__init__()
         self.grid = tuple(grid)
         if self.grid == (0, 0):
@@ -188,6 +194,12 @@ class Actor(nn.Module):
         else:
             self.register_buffer("commands", command_grid(*self.grid))
             self.net = mlp(in_features, hidden, len(self.commands))
+            # Added to the scores before the pick (`NetworkConfig.grid_without_stop`); not in the state dict,
+            # so a grid student saved before it loads as it was.
+            pick_bias = torch.zeros(len(self.commands))
+            if without_stop:
+                pick_bias[self.nearest_command(ActionScaler().to_normalised(torch.zeros(1, ACTION_DIM)))] = -1e9
+            self.register_buffer("pick_bias", pick_bias, persistent=False)
 
     def logits(self, features: torch.Tensor) -> torch.Tensor:
         """A grid actor's score of every command, (B, v_samples * w_samples)."""
@@ -196,7 +208,7 @@ class Actor(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         if self.grid == (0, 0):
             return torch.tanh(self.net(features))
-        return self.commands[self.net(features).argmax(dim=-1)]
+        return self.commands[(self.net(features) + self.pick_bias).argmax(dim=-1)]
 
     def nearest_command(self, normalised: torch.Tensor) -> torch.Tensor:
         """Index of the grid command nearest each normalised action (B, 2): a teacher label's class."""

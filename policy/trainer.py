@@ -130,13 +130,13 @@ def load_train_config(path: Path | None, **overrides: Any) -> TrainConfig:
     return TrainConfig(**raw)
 
 
-def make_agent(config: TrainConfig, spec, action_grid: tuple[int, int] = (0, 0)):
+def make_agent(config: TrainConfig, spec, action_grid: tuple[int, int] = (0, 0), grid_without_stop: bool = False):
     memory = config.depth_memory or config.ego_sectors > 0 or config.target_memory
     san = SanConfig(history_len=spec.history_len, depth_bins=PROFILE_BINS if memory else 0,
                     ego_sectors=config.ego_sectors, ego_steps=config.ego_steps, ego_recency=config.ego_recency,
                     target_memory=config.target_memory)
     network = NetworkConfig.from_spec(spec, use_san=config.algo != "td3", cnn=config.cnn, san=san,
-                                      action_grid=action_grid)
+                                      action_grid=action_grid, grid_without_stop=grid_without_stop)
     base = {"network": dataclasses.asdict(network), "gamma": config.gamma, "n_step": config.n_step, "seed": config.seed}
     return build_agent(config.algo, base)
 

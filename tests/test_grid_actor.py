@@ -69,7 +69,7 @@ def test_a_grid_student_is_refused_where_its_head_cannot_go(tmp_path) -> None:
         _grid_config(regret_weight=1.0)
     regressor = make_agent(TrainConfig(algo="san-td3", seed=1, ego_sectors=36, target_memory=True), ObservationSpec())
     save_policy(tmp_path / "regressor.pt", "san-td3", regressor)
-    with pytest.raises(ValueError, match="actor grid of \\(0, 0\\), asked for a grid"):
+    with pytest.raises(ValueError, match="actor grid of \\(0, 0\\) \\(grid_without_stop False\\), asked for a grid"):
         Distiller(_grid_config(init_from=str(tmp_path / "regressor.pt")), tmp_path / "b")
     grid = make_agent(TrainConfig(algo="san-td3", seed=1), ObservationSpec(), action_grid=(6, 13))
     save_policy(tmp_path / "grid.pt", "san-td3", grid)
@@ -93,3 +93,44 @@ def test_a_grid_student_exports_and_agrees_with_torch(tmp_path) -> None:
     path = tmp_path / "grid.pt"
     save_policy(path, "san-td3", agent)
     assert compare_with_torch(path, export_onnx(path, tmp_path / "grid.onnx")) < 1e-4
+
+
+def test_a_grid_student_without_the_stop_never_stands_still_even_where_it_scores_the_stop_best(tmp_path) -> None:
+    torch.set_num_threads(1)
+    agent = make_agent(TrainConfig(algo="san-td3", seed=7, ego_sectors=36, target_memory=True), ObservationSpec(),
+                       action_grid=(6, 13), grid_without_stop=True)
+    actor = agent.actor
+    stop = int(actor.nearest_command(ActionScaler().to_normalised(torch.zeros(1, 2))))
+    np.testing.assert_allclose(ActionScaler().to_raw(actor.commands[stop]).numpy(), [0.0, 0.0], atol=1e-6)
+    with torch.no_grad():  # the standing stop scores best of all, by far, for every input
+        actor.net[-1].weight.normal_(0.0, 1.0)
+        actor.net[-1].bias.zero_()
+        actor.net[-1].bias[stop] = 1e3
+    features = torch.randn(16, actor.net[0].in_features)
+    assert (actor.logits(features).argmax(dim=-1) == stop).all(), "still scored: the loss trains it"
+    picks = actor(features)
+    assert not torch.isclose(picks, actor.commands[stop]).all(dim=-1).any()
+    # The second best is what it does.
+    scores = actor.logits(features).detach().clone()
+    scores[:, stop] = -np.inf
+    torch.testing.assert_close(picks, actor.commands[scores.argmax(dim=-1)])
+    path = tmp_path / "nostop.pt"
+    save_policy(path, "san-td3", agent)
+    _algo, loaded = load_agent(path)
+    assert loaded.encoder.config.grid_without_stop
+    torch.testing.assert_close(loaded.actor(features), picks)
+    assert compare_with_torch(path, export_onnx(path, tmp_path / "nostop.onnx")) < 1e-4
+    # A grid student saved before the setting loads with the stop among its picks, as it was trained.
+    plain = make_agent(TrainConfig(algo="san-td3", seed=7), ObservationSpec(), action_grid=(6, 13))
+    save_policy(tmp_path / "plain.pt", "san-td3", plain)
+    data = torch.load(tmp_path / "plain.pt", weights_only=False)
+    del data["config"]["network"]["grid_without_stop"]
+    torch.save(data, tmp_path / "old.pt")
+    _algo, old = load_agent(tmp_path / "old.pt")
+    assert not old.encoder.config.grid_without_stop and not old.actor.pick_bias.any()
+    with pytest.raises(ValueError, match="needs grid_actions"):
+        _grid_config(grid_actions=False, grid_without_stop=True)
+    with pytest.raises(ValueError, match="needs an action_grid"):
+        make_agent(TrainConfig(algo="san-td3"), ObservationSpec(), grid_without_stop=True)
+    with pytest.raises(ValueError, match="grid_without_stop False"):
+        Distiller(_grid_config(grid_without_stop=True, init_from=str(tmp_path / "plain.pt")), tmp_path / "b")
