@@ -90,6 +90,8 @@ class PrivilegedTeacher:
         """Forget which obstacles were seen (only matters with `fov_deg`)."""
         self._last_seen_s: np.ndarray | None = None
         self._seen_xy: np.ndarray | None = None
+        self._planned: np.ndarray | None = None
+        """The mask `visible_obstacles` last gave: what the last `act` planned with."""
         self._clock_s = 0.0
 
     def visible_obstacles(self, state: dict[str, np.ndarray]) -> np.ndarray:
@@ -111,6 +113,7 @@ class PrivilegedTeacher:
         self._seen_xy[in_view] = state["obstacle_xy"][in_view]
         usable = self._clock_s - self._last_seen_s <= self.config.memory_s
         self._clock_s += CONTROL_PERIOD_S  # act() is called once per control tick
+        self._planned = usable
         return usable
 
     def remembered_obstacles(self, count: int) -> np.ndarray:
@@ -118,10 +121,9 @@ class PrivilegedTeacher:
         advancing the memory's clock: what a student could know of from what it saw."""
         if self.config.fov_deg is None:
             return np.ones(count, bool)
-        if self._last_seen_s is None or len(self._last_seen_s) != count:
+        if self._planned is None or len(self._planned) != count:
             return np.zeros(count, bool)
-        # visible_obstacles has advanced the clock one tick past the sighting it just recorded.
-        return np.round(self._clock_s - CONTROL_PERIOD_S - self._last_seen_s, 6) <= self.config.memory_s
+        return self._planned.copy()
 
     def believed_obstacles(self, state: dict[str, np.ndarray], usable: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
