@@ -123,6 +123,11 @@ class DistillConfig:
     grid_without_stop: bool = False
     """With `grid_actions`: the student never acts with the standing stop (`NetworkConfig.grid_without_stop`);
     it is still trained on the teacher's stops."""
+    grid_soft_temperature: float = 0.0
+    """With `grid_actions`, above 0: the cross-entropy target is softmax(-regret / T) over the teacher's grid
+    (`PrivilegedTeacher.act_with_regret`) instead of its one pick (0). Where two commands are nearly as good,
+    a one-hot target calls one of them wrong on every sample; the soft target says both are fine and the
+    commands that break the safety gap are not."""
     surround_weight: float = 0.0
     """Weight of an auxiliary loss (0: off, a training aid only): a linear readout of the student's features
     predicts `policy.ego_memory.surround_nearness` of the obstacles its teacher plans round, where they are
@@ -143,6 +148,11 @@ class DistillConfig:
             raise ValueError(f"regret_weight must be >= 0, got {self.regret_weight}")
         if self.grid_without_stop and not self.grid_actions:
             raise ValueError("grid_without_stop leaves the standing stop out of a grid actor's picks: it needs "
+                             "grid_actions (--grid-actions)")
+        if not self.grid_soft_temperature >= 0.0:
+            raise ValueError(f"grid_soft_temperature must be >= 0, got {self.grid_soft_temperature}")
+        if self.grid_soft_temperature and not self.grid_actions:
+            raise ValueError("grid_soft_temperature softens a grid actor's cross-entropy target: it needs "
                              "grid_actions (--grid-actions)")
         if not self.surround_weight >= 0.0:
             raise ValueError(f"surround_weight must be >= 0, got {self.surround_weight}")
@@ -336,7 +346,7 @@ class Dataset:
             missing = [key for key in self.arrays if key not in data.files]
             if missing:
                 why = {"depth_history": "its student had no depth memory",
-                       "regret": "it was collected without --regret-weight",
+                       "regret": "it was collected without --regret-weight or --grid-soft-temperature",
                        "surround": "it was collected without --surround-weight"}
                 raise ValueError(f"dataset {path} lacks {', '.join(missing)} ("
                                  + "; ".join(why.get(key, "an older format") for key in missing) + ")")
@@ -409,6 +419,12 @@ def mirror_samples(obs: dict[str, np.ndarray], label: np.ndarray, rows: np.ndarr
         regret[rows] = regret[rows][:, :, ::-1]
     if surround is not None:  # (B, sectors) anticlockwise from straight ahead: sector k becomes -k
         surround[rows] = np.roll(surround[rows][:, ::-1], 1, axis=1)
+
+
+def soft_grid_target(regret: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Class probabilities over a grid actor's commands from the teacher's regret grids (B, V, W): the pick
+    (regret 0) most likely, a command `temperature` worse e times less, in the actor's v-major order."""
+    return torch.softmax(-regret.reshape(len(regret), -1) / temperature, dim=-1)
 
 
 def interpolate_regret(regret: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -504,7 +520,7 @@ class Distiller:
         san = self.agent.encoder.san
         self.data = Dataset(config.capacity, (first.camera.height, first.camera.width), first.camera.max_z_m,
                             profiles=san is not None and san.config.depth_bins > 0,
-                            regret_grid=self._teacher_grid() if config.regret_weight else None,
+                            regret_grid=self._teacher_grid() if self._keeps_regret else None,
                             surround=self.surround_head is not None)
         self.grown = sorted(grown)
         self.last_success = math.nan
@@ -598,7 +614,7 @@ class Distiller:
             teacher.reset()
             use_teacher = self.rng.random() < beta  # per-episode mixture keeps each rollout coherent
             while True:
-                if self.config.regret_weight:
+                if self._keeps_regret:
                     label, regret = teacher.act_with_regret(env.privileged_state())
                 else:
                     label, regret = teacher.act(env.privileged_state()), None
@@ -612,6 +628,11 @@ class Distiller:
                     outcomes[info["outcome"]] = outcomes.get(info["outcome"], 0) + 1
                     break
         return outcomes
+
+    @property
+    def _keeps_regret(self) -> bool:
+        """The teacher's regret grids are collected for the regret loss and for the soft grid target."""
+        return bool(self.config.regret_weight or self.config.grid_soft_temperature)
 
     @staticmethod
     def _surround(env, teacher: PrivilegedTeacher) -> np.ndarray:
@@ -641,7 +662,11 @@ class Distiller:
             target = self.scaler.to_normalised(torch.as_tensor(batch.label))
             if self.config.grid_actions:
                 logits = self.agent.actor.logits(features)
-                per_sample = F.cross_entropy(logits, self.agent.actor.nearest_command(target), reduction="none")
+                if self.config.grid_soft_temperature:
+                    soft = soft_grid_target(torch.as_tensor(batch.regret), self.config.grid_soft_temperature)
+                    per_sample = F.cross_entropy(logits, soft, reduction="none")
+                else:
+                    per_sample = F.cross_entropy(logits, self.agent.actor.nearest_command(target), reduction="none")
                 with torch.no_grad():  # the log's squared error is of the command it acts with, as for regression
                     squared = ((self.agent.actor.commands[logits.argmax(dim=-1)] - target) ** 2).mean(dim=-1).numpy()
             else:
@@ -650,7 +675,7 @@ class Distiller:
                 squared = per_sample.detach().numpy()
             split[0] += squared[batch.near].sum(), batch.near.sum()
             split[1] += squared[~batch.near].sum(), (~batch.near).sum()
-            if batch.regret is not None:
+            if self.config.regret_weight:
                 per_sample = per_sample + self.config.regret_weight * interpolate_regret(
                     torch.as_tensor(batch.regret), predicted)
             if self.surround_head is not None:

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from policy.checkpoint import CheckpointError, load_agent, save_policy
-from policy.distill import DistillConfig, Distiller
+from policy.distill import DistillConfig, Distiller, soft_grid_target
 from policy.export import compare_with_torch, export_onnx
 from policy.networks import ActionScaler, command_grid, obs_to_tensors
 from policy.teacher import PrivilegedTeacher
@@ -134,3 +134,44 @@ def test_a_grid_student_without_the_stop_never_stands_still_even_where_it_scores
         make_agent(TrainConfig(algo="san-td3"), ObservationSpec(), grid_without_stop=True)
     with pytest.raises(ValueError, match="grid_without_stop False"):
         Distiller(_grid_config(grid_without_stop=True, init_from=str(tmp_path / "plain.pt")), tmp_path / "b")
+
+
+def test_the_soft_grid_target_follows_the_teachers_regret() -> None:
+    regret = torch.full((2, 6, 13), 5.0)
+    regret[0, 3, 4] = 0.0  # one pick, the rest far worse: the target is its one-hot, as without softening
+    regret[1, 2, 6] = regret[1, 2, 7] = 0.0  # two commands equally good: half each
+    regret[1, 2, 8] = 0.05  # one temperature worse: e times less likely
+    soft = soft_grid_target(regret, 0.05)
+    assert soft.shape == (2, 78)
+    np.testing.assert_allclose(soft.sum(dim=-1).numpy(), 1.0, rtol=1e-6)
+    assert int(soft[0].argmax()) == 3 * 13 + 4 and float(soft[0].max()) > 0.999
+    pair = soft[1, [2 * 13 + 6, 2 * 13 + 7, 2 * 13 + 8]].numpy()
+    np.testing.assert_allclose(pair[0], pair[1], rtol=1e-6)
+    np.testing.assert_allclose(pair[0] / pair[2], np.e, rtol=1e-4)
+
+
+def test_a_soft_target_student_collects_regret_and_learns_the_teachers_picks(tmp_path) -> None:
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="needs grid_actions"):
+        _grid_config(grid_actions=False, grid_soft_temperature=0.05)
+    with pytest.raises(ValueError, match=">= 0"):
+        _grid_config(grid_soft_temperature=-1.0)
+    distiller = Distiller(_grid_config(grid_soft_temperature=0.05), tmp_path / "soft")
+    distiller.collect(200, beta=1.0)
+    batch = distiller.data.sample(np.random.default_rng(1), 64)
+    assert batch.regret is not None and batch.regret.shape == (64, 6, 13)
+    actor = distiller.agent.actor
+    labels = actor.nearest_command(distiller.scaler.to_normalised(torch.as_tensor(batch.label)))
+    target = soft_grid_target(torch.as_tensor(batch.regret), 0.05)
+    assert (target.argmax(dim=-1) == labels).float().mean() > 0.95, "the soft target's mode is the teacher's pick"
+
+    def agreement() -> float:
+        with torch.no_grad():
+            picks = actor.logits(distiller.agent.encoder(obs_to_tensors(batch.obs))).argmax(dim=-1)
+        return float((picks == labels).float().mean())
+
+    before = agreement()
+    loss_first = distiller.train(1)
+    loss_later = distiller.train(150)
+    assert loss_later < loss_first
+    assert agreement() > max(0.5, before + 0.3)
