@@ -93,6 +93,8 @@ class SoftwareD435:
         # Pair frames by timestamp, as the D435's own depth/colour matcher does.
         self.device.create_matcher(rs.matchers.dlr_c)
         self._lock = threading.Lock()
+        self.plugged = True
+        """False once unplugged (`SoftwareDeviceSource.unplug`): a camera off the bus delivers nothing more."""
 
     def _add_stream(self, sensor: rs.software_sensor, kind: rs.stream, fmt: rs.format, bpp: int, uid: int,
                     intrinsics: Intrinsics) -> rs.video_stream_profile:
@@ -105,13 +107,15 @@ class SoftwareD435:
 
     def feed(self, rgb: np.ndarray, z16: np.ndarray, frame_number: int, timestamp_ms: float | None = None,
              *, color: bool = True, depth: bool = True) -> None:
-        """Push one frame of each stream (dropped silently, as by a camera, while nobody streams)."""
+        """Push one frame of each stream (dropped silently, as by a camera, while nobody streams or unplugged)."""
         if rgb.shape != (self.height, self.width, 3) or rgb.dtype != np.uint8:
             raise ValueError(f"colour must be uint8 {(self.height, self.width, 3)}, got {rgb.dtype} {rgb.shape}")
         if z16.shape != (self.height, self.width) or z16.dtype != np.uint16:
             raise ValueError(f"depth must be uint16 {(self.height, self.width)}, got {z16.dtype} {z16.shape}")
         stamp = time.time() * 1000.0 if timestamp_ms is None else timestamp_ms
         with self._lock:
+            if not self.plugged:
+                return
             if depth:
                 self._push(self._depth_sensor, self._depth_profile, z16, 2, frame_number, stamp)
             if color:
@@ -154,13 +158,20 @@ class SoftwareDeviceSource:
         return camera.device
 
     def plug(self, camera: SoftwareD435) -> None:
+        with camera._lock:
+            camera.plugged = True
         with self._lock:
             self._camera = camera
 
     def unplug(self) -> SoftwareD435 | None:
-        """The camera vanishes: no more frames from it, and `find` no longer returns it."""
+        """The camera vanishes: `find` no longer returns it, and from the moment this returns it delivers no
+        frame, not even one a feeder was rendering for it (which on a loaded host can take longer than the
+        driver's frame timeout, and would make the unplug look noticed late)."""
         with self._lock:
             camera, self._camera = self._camera, None
+        if camera is not None:
+            with camera._lock:  # a push in progress finishes first
+                camera.plugged = False
         return camera
 
 
