@@ -26,6 +26,20 @@ def _grid_config(**changes) -> DistillConfig:
     return dataclasses.replace(base, **changes)
 
 
+def _train_and_compare_picks(distiller: Distiller, batch, labels: torch.Tensor) -> tuple[float, float, float, float]:
+    """The share of `batch` where the student picks the teacher's command before and after 151 updates, and
+    the first and last update's loss."""
+    def agreement() -> float:
+        with torch.no_grad():
+            picks = distiller.agent.actor.logits(distiller.agent.encoder(obs_to_tensors(batch.obs))).argmax(dim=-1)
+        return float((picks == labels).float().mean())
+
+    before = agreement()
+    loss_first = distiller.train(1)
+    loss_later = distiller.train(150)
+    return before, loss_first, loss_later, agreement()
+
+
 def test_the_grid_is_the_teachers_candidate_commands_in_its_order() -> None:
     teacher = PrivilegedTeacher(0.05, np.zeros((0, 5)))
     raw = ActionScaler().to_raw(command_grid(teacher.config.v_samples, teacher.config.w_samples)).numpy()
@@ -43,16 +57,9 @@ def test_a_grid_student_learns_the_teachers_picks_and_acts_only_with_them(tmp_pa
     np.testing.assert_allclose(actor.commands[labels].numpy(),  # every teacher label is a grid command
                                distiller.scaler.to_normalised(torch.as_tensor(batch.label)).numpy(), atol=1e-5)
 
-    def agreement() -> float:
-        with torch.no_grad():
-            picks = actor.logits(distiller.agent.encoder(obs_to_tensors(batch.obs))).argmax(dim=-1)
-        return float((picks == labels).float().mean())
-
-    before = agreement()
-    loss_first = distiller.train(1)
-    loss_later = distiller.train(150)
+    before, loss_first, loss_later, after = _train_and_compare_picks(distiller, batch, labels)
     assert loss_later < loss_first and loss_first > 3.0, "cross-entropy over 78 commands starts near ln 78"
-    assert agreement() > max(0.6, before + 0.3)
+    assert after > max(0.6, before + 0.3)
     teacher_commands = PrivilegedTeacher(0.05, np.zeros((0, 5))).candidates
     acts = distiller.agent.act(batch.obs)
     assert acts.shape == (64, 2)
@@ -165,13 +172,6 @@ def test_a_soft_target_student_collects_regret_and_learns_the_teachers_picks(tmp
     target = soft_grid_target(torch.as_tensor(batch.regret), 0.05)
     assert (target.argmax(dim=-1) == labels).float().mean() > 0.95, "the soft target's mode is the teacher's pick"
 
-    def agreement() -> float:
-        with torch.no_grad():
-            picks = actor.logits(distiller.agent.encoder(obs_to_tensors(batch.obs))).argmax(dim=-1)
-        return float((picks == labels).float().mean())
-
-    before = agreement()
-    loss_first = distiller.train(1)
-    loss_later = distiller.train(150)
+    before, loss_first, loss_later, after = _train_and_compare_picks(distiller, batch, labels)
     assert loss_later < loss_first
-    assert agreement() > max(0.5, before + 0.3)
+    assert after > max(0.5, before + 0.3)
