@@ -5,7 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 source scripts/bootstrap.sh
 ruff check .
-export SANAV_TEST_WATCHDOG_FILE=${SANAV_TEST_WATCHDOG_FILE:-$PWD/.pytest_cache/hung-test.txt}
+export SANAV_TEST_WATCHDOG_FILE=${SANAV_TEST_WATCHDOG_FILE:-${TMPDIR:-/tmp}/sanav-hung-test-$$.txt}
 rm -f "$SANAV_TEST_WATCHDOG_FILE"
 status=0
 python -m pytest -q "$@" || status=$?

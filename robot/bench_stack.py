@@ -120,9 +120,9 @@ def bench_stack_latency(scenario: str = "static4", episodes: int = 5, seed: int 
         for sub in subs:
             sub.undeclare()
     finally:
-        stack.stop()
-        if listener:
+        if listener:  # before waiting for the nodes to exit: a real-time waiter can starve their last threads
             drop_realtime()
+        stack.stop()
 
     def pct(values: list[float], q: float) -> float | None:
         return float(np.percentile(values, q)) if values else None

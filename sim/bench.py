@@ -12,17 +12,31 @@ is why the sim profile renders 424x240.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import statistics
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
 
-def _pin_one_core() -> None:
-    if hasattr(os, "sched_setaffinity"):
-        cores = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cores[-1]})
+@contextlib.contextmanager
+def _pinned_to_one_core() -> Iterator[None]:
+    """The calling thread on its last allowed core for the measurement, and back on all of them after.
+
+    Not left pinned: a caller that goes on (a test session, a notebook) would run every later thread and child
+    process it starts on that one core, where a real-time waiter then starves the processes it waits for.
+    """
+    if not hasattr(os, "sched_setaffinity"):
+        yield
+        return
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {max(allowed)})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, allowed)
 
 
 def _steps_per_second(env, steps: int, rng: np.random.Generator) -> float:
@@ -42,7 +56,11 @@ def _summary(values: list[float]) -> dict:
 
 def bench_sim(scenario: str = "dynamic12", steps: int = 3000, runs: int = 5, rgb_frames: int = 20) -> dict:
     """Median env steps/s per depth backend, and RGB frames/s at 640x480 per colour backend."""
-    _pin_one_core()
+    with _pinned_to_one_core():
+        return _bench_sim_pinned(scenario, steps, runs, rgb_frames)
+
+
+def _bench_sim_pinned(scenario: str, steps: int, runs: int, rgb_frames: int) -> dict:
     from sim.env import CrowdNavEnv
 
     result: dict = {"scenario": scenario, "steps_per_run": steps}

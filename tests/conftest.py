@@ -9,6 +9,7 @@ has fd 2 captured by then, so the dump goes to `WATCHDOG_FILE`, which test.sh pr
 
 import faulthandler
 import os
+import tempfile
 from pathlib import Path
 from typing import TextIO
 
@@ -18,7 +19,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 WATCHDOG_MARGIN_S = float(os.environ.get("SANAV_TEST_WATCHDOG_MARGIN_S", 60.0))
 WATCHDOG_FILE = Path(os.environ.get("SANAV_TEST_WATCHDOG_FILE",
-                                    Path(__file__).resolve().parents[1] / ".pytest_cache" / "hung-test.txt"))
+                                    Path(tempfile.gettempdir()) / f"sanav-hung-test-{os.getpid()}.txt"))
+"""Outside the checkout: a test that clears `.pytest_cache` once took the file with it."""
 _watchdog: dict[str, TextIO] = {}
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -105,8 +107,10 @@ def test_bench_sim_command_prints_every_measure() -> None:
 
     from robot.cli import app
 
+    cores = os.sched_getaffinity(0)
     result = CliRunner().invoke(app, ["bench", "sim", "--runs", "1", "--steps", "20", "--scenario", "static4"])
     assert result.exit_code == 0, result.output
+    assert os.sched_getaffinity(0) == cores, "the benchmark pins itself to one core only while it measures"
     for measure in ("env_steps_per_s (prism depth)", "rgb_frames_per_s (640x480, prism)",
                     "sim_camera_frame_ms (424x240)"):
         assert measure in result.output
