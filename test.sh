@@ -9,7 +9,9 @@ export SANAV_TEST_WATCHDOG_FILE=${SANAV_TEST_WATCHDOG_FILE:-${TMPDIR:-/tmp}/sana
 rm -f "$SANAV_TEST_WATCHDOG_FILE"
 status=0
 python -m pytest -q "$@" || status=$?
-if [[ $status -ne 0 && -s $SANAV_TEST_WATCHDOG_FILE ]]; then
+# The file always names the running test; only a watchdog that fired adds faulthandler's "Timeout (" dump
+# (where pytest-timeout stopped the test itself, its own dump is already in the output above).
+if [[ $status -ne 0 ]] && grep -qs '^Timeout (' "$SANAV_TEST_WATCHDOG_FILE"; then
   echo "--- a test hung; the watchdog's dump ($SANAV_TEST_WATCHDOG_FILE):" >&2
   cat "$SANAV_TEST_WATCHDOG_FILE" >&2
 fi
