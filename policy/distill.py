@@ -473,7 +473,10 @@ class Distiller:
             _algo, self.agent = load_agent(self.run_dir / CHECKPOINT_FILE)
             grown = set(saved["grown"])
         elif config.init_from:
-            _algo, self.agent = load_agent(config.init_from)
+            algo, self.agent = load_agent(config.init_from)
+            if algo != "san-td3":
+                raise ValueError(f"init_from {config.init_from}: a {algo} policy; a student starts from a san-td3 "
+                                 "one (an ensemble is not trained further: distil its members)")
             if ((self.agent.actor.grid != (0, 0)) != config.grid_actions
                     or self.agent.encoder.config.grid_without_stop != config.grid_without_stop):
                 raise ValueError(f"grid_actions: the student of {config.init_from} has an actor grid of "

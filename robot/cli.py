@@ -435,7 +435,7 @@ def plot_runs_cmd(
 
 @app.command()
 def export(
-    policy: Annotated[Path, typer.Argument(help="A san-td3 or td3 policy checkpoint.")],
+    policy: Annotated[Path, typer.Argument(help="A san-td3, td3 or san-td3-ensemble policy checkpoint.")],
     out: Annotated[Path, typer.Option(help="ONNX file to write.")] = Path("out/policy.onnx"),
 ) -> None:
     """Export the actor (CNN + SAN + head) to ONNX and check onnxruntime against torch."""
@@ -452,6 +452,23 @@ def export(
         _fail(str(exc))
     diff = compare_with_torch(policy, path)
     console.print(f"wrote {path}; onnxruntime vs torch max |difference| = {diff:.2e}")
+
+
+@app.command()
+def ensemble(
+    members: Annotated[list[Path], typer.Argument(help="Two or more grid students (sanav distill --grid-actions) of one network.")],
+    out: Annotated[Path, typer.Option(help="Policy file to write (sanav eval --policy, sanav sim --policy).")] = Path("out/ensemble.pt"),
+) -> None:
+    """Join grid students into one policy that acts on their mean command scores (policy/ensemble.py)."""
+    from policy.checkpoint import CheckpointError
+    from policy.ensemble import make_ensemble
+
+    try:
+        made = make_ensemble([str(m) for m in members], str(out))
+    except CheckpointError as exc:
+        _fail(str(exc))
+    size_mb = out.stat().st_size / 1e6
+    console.print(f"wrote {out}: {made.size} members, {size_mb:.1f} MB")
 
 
 @app.command()
