@@ -4,7 +4,7 @@ Why: students distilled from the same teacher with different seeds fit its label
 differently where the camera shows too little (an obstacle that left the view, which way round it the
 teacher went). A command that every member scores well is more often a safe one than any single member's
 pick, the usual gain of an ensemble over its members. Each member is the paper's network (depth CNN + SAN
-+ actor) with a grid head (`policy.networks.Actor`); the ensemble sums nothing new and learns nothing: its
++ actor) with a grid head (`policy.networks.Actor`); the ensemble adds no weights and learns nothing: its
 score of a command is the mean over members of log-softmax of their scores, and it acts with the best one
 (the masked stop stays masked). The members run side by side on the same observation, so the ONNX export
 (`policy.export`) and the policy service take it as one actor, and one decision costs the members' sum.
