@@ -317,14 +317,18 @@ def test_random_shift_is_a_small_edge_padded_crop() -> None:
     assert n_shifted > len(slots) // 2
 
 
-def test_sampling_256_is_fast() -> None:
+def test_sampling_256_from_a_full_buffer_gives_whole_batches() -> None:
+    """A batch of the training size from a buffer of two envs' long episodes (the shape `sanav train` samples).
+    Its speed is printed for a look, not asserted: timings belong to benchmarks on this shared machine."""
     buffer = ReplayBuffer(20_000, SPEC, n_envs=2, n_step=3, shift_px=2)
     run_episodes(buffer, [300] * 10, ["truncated"] * 10, n_envs=2)
-    buffer.sample(256)
     times = []
     for _ in range(30):
         start = time.perf_counter()
-        buffer.sample(256)
+        batch = buffer.sample(256)
         times.append(time.perf_counter() - start)
+        assert batch["obs"]["depth"].shape == (256, SPEC.depth_height, SPEC.depth_width)
+        assert batch["next_obs"]["depth"].shape == (256, SPEC.depth_height, SPEC.depth_width)
+        assert all(len(value) == 256 for key, value in batch.items() if key not in ("obs", "next_obs"))
+        assert np.isfinite(batch["reward"]).all()
     print(f"sample(256): min {1e3 * min(times):.2f} ms, median {1e3 * np.median(times):.2f} ms")
-    assert min(times) < 4e-3  # ~1.2 ms here on a quiet core; the margin is for a shared CI machine
