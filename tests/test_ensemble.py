@@ -120,7 +120,7 @@ def test_unlike_members_and_training_an_ensemble_are_refused(tmp_path) -> None:
                            init_from=str(made))
     with pytest.raises(ValueError, match="an ensemble is not trained further"):
         Distiller(config, tmp_path / "distill")
-    with pytest.raises((ValueError, CheckpointError)):
+    with pytest.raises(CheckpointError, match="action_grid"):  # a grid head does not fit TD3's actor
         Trainer(TrainConfig(algo="san-td3", init_from=str(made), ego_sectors=36, target_memory=True,
                             total_steps=10), tmp_path / "train")
     with pytest.raises(ValueError, match="acts deterministically"):
