@@ -135,14 +135,16 @@ def build_agent(algo: str, config: dict[str, Any]):
 
         fields = {f.name for f in dataclasses.fields(DQNConfig)}
         return DQNAgent(DQNConfig(**{**{k: v for k, v in config.items() if k in fields}, "network": network}))
-    if algo == "san-td3-ensemble":
+    from policy.ensemble import ALGO as ENSEMBLE_ALGO
+
+    if algo == ENSEMBLE_ALGO:
         from policy.ensemble import build_ensemble
 
         try:
             return build_ensemble(config)
         except ValueError as exc:
             raise CheckpointError(f"ensemble: {exc}") from None
-    raise CheckpointError(f"algo {algo!r}: expected san-td3, td3, san-td3-ensemble or dqn-san")
+    raise CheckpointError(f"algo {algo!r}: expected san-td3, td3, {ENSEMBLE_ALGO} or dqn-san")
 
 
 def load_agent(path: str | Path, expect_network: NetworkConfig | None = None):

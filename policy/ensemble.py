@@ -19,8 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policy.networks import ActionScaler, Actor, Encoder, NetworkConfig, obs_to_tensors
-from policy.san import attention_to_history
+from policy.networks import ActionScaler, Actor, Encoder, NetworkConfig
 
 ALGO = "san-td3-ensemble"
 
@@ -116,21 +115,11 @@ class EnsembleAgent:
 
     def act(self, obs: Mapping[str, np.ndarray], noise_std: float = 0.0, return_attention: bool = False):
         """As `TD3Agent.act`, deterministic only."""
-        from policy.td3 import ACTION_HIGH, ACTION_LOW
+        from policy.td3 import act_on
 
         if noise_std:
             raise ValueError("an ensemble acts deterministically: noise_std must be 0")
-        tensors = obs_to_tensors(obs, self.device)
-        single = np.ndim(obs["depth"]) == 2
-        with torch.inference_mode():
-            features, weights = self.encoder(tensors, return_attention=True)
-            raw = self.scaler.to_raw(self.actor(features)).cpu().numpy()
-            attention = None if weights is None else attention_to_history(weights, tensors["history_mask"]).numpy()
-        raw = np.clip(raw, ACTION_LOW, ACTION_HIGH)
-        if single:
-            raw = raw[0]
-            attention = None if attention is None else attention[0]
-        return (raw, attention) if return_attention else raw
+        return act_on(self.encoder, self.actor, self.scaler, obs, self.device, return_attention)
 
     def state_dict(self) -> dict[str, object]:
         """What `policy.checkpoint.save_policy` keeps: the members' configs and their weights."""

@@ -89,8 +89,10 @@ def example_inputs(agent, batch: int = 1) -> tuple[torch.Tensor, ...]:
 
 def actor_onnx(algo: str, agent, out: str | Path | io.BytesIO, with_attention: bool = False) -> None:
     """Write `agent`'s deployed actor as ONNX to a path or a buffer (batch dimension dynamic)."""
-    if algo not in ("san-td3", "td3", "san-td3-ensemble"):
-        raise CheckpointError(f"export supports san-td3, td3 and san-td3-ensemble actors, not {algo}")
+    from policy.ensemble import ALGO as ENSEMBLE_ALGO
+
+    if algo not in ("san-td3", "td3", ENSEMBLE_ALGO):
+        raise CheckpointError(f"export supports san-td3, td3 and {ENSEMBLE_ALGO} actors, not {algo}")
     with_attention = with_attention and agent.encoder.san is not None
     model = ExportedActor(agent.encoder, agent.actor, with_attention, input_names(agent)).eval()
     outputs = [OUTPUT_NAME, ATTENTION_NAME] if with_attention else [OUTPUT_NAME]

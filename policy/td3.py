@@ -40,6 +40,29 @@ ACTION_LOW = np.array([V_MIN_MPS, -W_MAX_RADPS], np.float32)
 ACTION_HIGH = np.array([V_MAX_MPS, W_MAX_RADPS], np.float32)
 
 
+def act_on(encoder, actor, scaler: ActionScaler, obs: Mapping[str, np.ndarray], device: torch.device,
+           return_attention: bool = False, perturb=None):
+    """`TD3Agent.act`'s work for any encoder and actor pair (a student's, an ensemble's): obs to tensors, the
+    normalised action (after `perturb`, exploration noise, when given), clipped to the bounds and raw, with
+    the attention per history row when asked; one observation dict gives (2,), a batch (N, 2)."""
+    tensors = obs_to_tensors(obs, device)
+    single = np.ndim(obs["depth"]) == 2
+    with torch.inference_mode():
+        features, weights = encoder(tensors, return_attention=True)
+        action = actor(features)
+        if perturb is not None:
+            action = perturb(action)
+        raw = scaler.to_raw(action.clamp(-1.0, 1.0)).cpu().numpy()
+        if weights is not None:
+            weights = attention_to_history(weights, tensors["history_mask"]).cpu().numpy()
+    raw = np.clip(raw, ACTION_LOW, ACTION_HIGH)
+    attention = weights
+    if single:
+        raw = raw[0]
+        attention = None if attention is None else attention[0]
+    return (raw, attention) if return_attention else raw
+
+
 @dataclass(frozen=True)
 class TD3Config:
     """TD3's constants: the TD3 paper's / CleanRL's defaults (also the baseline [13]'s), ours where noted."""
@@ -211,22 +234,11 @@ class TD3Agent:
         receives in the SAN ((20,) or (N, 20), see `policy.san.attention_to_history`; None without SAN),
         for the dashboard.
         """
-        tensors = obs_to_tensors(obs, self.device)
-        single = np.ndim(obs["depth"]) == 2
-        with torch.inference_mode():
-            features, weights = self.encoder(tensors, return_attention=True)
-            action = self.actor(features)
-            if noise_std > 0.0:
-                action = action + self._gaussian(action.shape, noise_std)
-            raw = self.scaler.to_raw(action.clamp(-1.0, 1.0)).cpu().numpy()
-            if weights is not None:
-                weights = attention_to_history(weights, tensors["history_mask"]).cpu().numpy()
-        raw = np.clip(raw, ACTION_LOW, ACTION_HIGH)
-        attention = weights
-        if single:
-            raw = raw[0]
-            attention = None if attention is None else attention[0]
-        return (raw, attention) if return_attention else raw
+        perturb = None
+        if noise_std > 0.0:
+            def perturb(action: torch.Tensor) -> torch.Tensor:
+                return action + self._gaussian(action.shape, noise_std)
+        return act_on(self.encoder, self.actor, self.scaler, obs, self.device, return_attention, perturb)
 
     # ---------------------------------------------------------------- persistence
 
