@@ -298,6 +298,29 @@ def eval_all(
         (out / "table.md").write_text(f"policy: {policy}, seed {seed}\n\n{table}\n")
 
 
+@app.command()
+def compare(
+    a: Annotated[Path, typer.Argument(help="Evaluation JSON (sanav eval --json) or folder (sanav eval-all --out): A.")],
+    b: Annotated[Path, typer.Argument(help="The same for B, run with the same seed and episodes.")],
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write the comparison as JSON here.")] = None,
+) -> None:
+    """Pair two evaluations episode by episode: where only one succeeded, and the exact McNemar p-value."""
+    from policy.compare import CompareError, compare_paths
+
+    try:
+        results = compare_paths(a, b)
+    except CompareError as exc:
+        _fail(str(exc))
+    rows = ["| scenario | A success | B success | A only | B only | McNemar p | episodes |",
+            "|---|---|---|---|---|---|---|"]
+    rows += [f"| {r.scenario} | {r.a_success:.3f} | {r.b_success:.3f} | {r.a_only} | {r.b_only} | "
+             f"{r.p_value:.3f} | {r.episodes} |" for r in results]
+    console.print(f"A: {a}\nB: {b}\n" + "\n".join(rows), highlight=False, soft_wrap=True)
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps({"a": str(a), "b": str(b), "rows": [r.as_dict() for r in results]}, indent=2))
+
+
 @app.command("render-scenarios")
 def render_scenarios(
     out: Annotated[Path, typer.Option(help="Output folder for the PNGs.")] = Path("docs/scenarios"),
