@@ -69,6 +69,10 @@ class DistillConfig:
     """With fov_aware_teacher: scenarios whose obstacles cut across the path keep the full teacher."""
     teacher_gap_m: float | None = None
     """The teacher's safety gap (`TeacherConfig.safety_gap_m`); None: its default."""
+    teacher_gap_large_m: float | None = None
+    """The teacher's safety gap in arenas larger than `LARGE_ARENA_M` (the rooms); None: `teacher_gap_m`.
+    A wider gap that pays among the small arenas' moving cylinders makes the teacher wait behind standing
+    pedestrians in a room, and its student time out there."""
     teacher_memory_s: float | None = None
     """How long the FOV-aware teacher remembers an obstacle it saw (`TeacherConfig.memory_s`); None: its default."""
     teacher_belief_mps: float | None = None
@@ -174,7 +178,7 @@ class DistillConfig:
         if self.grid_actions and self.regret_weight:
             raise ValueError("regret_weight interpolates a continuous command's regret; a grid actor (grid_actions) "
                              "picks a command: use one or the other")
-        for name in ("teacher_gap_m", "teacher_memory_s", "teacher_belief_mps"):
+        for name in ("teacher_gap_m", "teacher_gap_large_m", "teacher_memory_s", "teacher_belief_mps"):
             value = getattr(self, name)
             if value is not None and not value > 0.0:
                 raise ValueError(f"{name} must be > 0, got {value}")
@@ -192,7 +196,7 @@ LARGE_ARENA_M = 6.0
 
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
                 memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
-                belief_spread_mps: float | None = None) -> PrivilegedTeacher:
+                belief_spread_mps: float | None = None, large_arena_gap_m: float | None = None) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
     `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
@@ -200,9 +204,13 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
     fast walkers), whose students lost most to the limited teacher. `safety_gap_m` and `memory_s`, when
     given, replace the planner's defaults; `search` makes it search for a target the robot has not found
     yet (`TeacherConfig.search_until_found`); `belief_spread_mps` plans a limited teacher's obstacles out of
-    view where they were last seen (`TeacherConfig.belief_spread_mps`).
+    view where they were last seen (`TeacherConfig.belief_spread_mps`); `large_arena_gap_m`, when given,
+    replaces `safety_gap_m` in arenas larger than `LARGE_ARENA_M`.
     """
     obstacles = env.scenario.obstacles
+    large = max(env.scenario.arena_x_m, env.scenario.arena_y_m) > LARGE_ARENA_M
+    if large and large_arena_gap_m is not None:
+        safety_gap_m = large_arena_gap_m
     fast = obstacles.speed_max_mps > 0.5
     crossing = fast or obstacles.motion in ("crossing", "ped_crossing")
     config = TeacherConfig(horizon_s=2.5, uncertainty_mps=0.1) if fast else TeacherConfig()
@@ -218,7 +226,7 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
     if search:
         mode = "spin" if search is True else str(search)
         if mode == "auto":  # turning finds a target in a small arena; in a large room it hides behind people
-            mode = "waypoint" if max(env.scenario.arena_x_m, env.scenario.arena_y_m) > LARGE_ARENA_M else "spin_then_waypoint"
+            mode = "waypoint" if large else "spin_then_waypoint"
         config = replace(config, search_until_found=True, search_mode=mode, search_spin_s=search_spin_s)
     return PrivilegedTeacher(env.scenario.obstacles.radius_m, env.world.walls, config)
 
@@ -465,7 +473,8 @@ class Distiller:
         self.teachers = {name: teacher_for(env, config.fov_aware_teacher, config.full_teacher_for_crossing,
                                            config.teacher_gap_m, config.teacher_memory_s,
                                            config.teacher_search and config.teacher_search_mode,
-                                           belief_spread_mps=config.teacher_belief_mps)
+                                           belief_spread_mps=config.teacher_belief_mps,
+                                           large_arena_gap_m=config.teacher_gap_large_m)
                          for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
         grown: set[str] = set()

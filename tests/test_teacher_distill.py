@@ -115,6 +115,25 @@ def test_fov_aware_teacher_can_keep_full_information_where_obstacles_cross() -> 
     assert teacher_for(brownian, True, full_for_crossing=True).config.fov_deg is not None
 
 
+def test_the_rooms_can_have_a_teacher_gap_of_their_own(tmp_path) -> None:
+    """`--teacher-gap-large`: the gap in the rooms only; the small arenas keep `--teacher-gap`, and without
+    it the rooms do too. A Distiller hands it to the teachers of its rooms, and refuses a gap <= 0."""
+    from policy.distill import teacher_for
+    from sim.env import CrowdNavEnv
+
+    small, room = CrowdNavEnv(scenario="dynamic8"), CrowdNavEnv(scenario="room_static")
+    assert teacher_for(small, True, safety_gap_m=0.25, large_arena_gap_m=0.2).config.safety_gap_m == 0.25
+    assert teacher_for(room, True, safety_gap_m=0.25, large_arena_gap_m=0.2).config.safety_gap_m == 0.2
+    assert teacher_for(room, True, safety_gap_m=0.25).config.safety_gap_m == 0.25
+    config = DistillConfig(scenarios=("dynamic8", "room_static"), rounds=1, steps_per_round=10,
+                           updates_per_round=1, capacity=500, eval_episodes=1, num_threads=1,
+                           fov_aware_teacher=True, teacher_gap_m=0.25, teacher_gap_large_m=0.2)
+    gaps = {name: t.config.safety_gap_m for name, t in Distiller(config, tmp_path).teachers.items()}
+    assert gaps == {"dynamic8": 0.25, "room_static": 0.2}
+    with pytest.raises(ValueError, match="teacher_gap_large_m must be > 0"):
+        DistillConfig(teacher_gap_large_m=0.0)
+
+
 def collected(run_dir, scenario: str, steps: int, beta: float, **settings) -> Distiller:
     """A one-round distiller on `scenario` that has collected `steps` steps (teacher share `beta`)."""
     config = DistillConfig(scenarios=(scenario,), rounds=1, steps_per_round=steps, updates_per_round=1,
