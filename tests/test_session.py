@@ -118,16 +118,21 @@ def test_d435_sized_colour_and_depth_pub_sub(clients: tuple[zenoh.Session, zenoh
     colours = [rng.integers(0, 256, (480, 848, 3), dtype=np.uint8) for _ in range(3)]
     depths = [rng.integers(0, 10_000, (480, 848), dtype=np.uint16) for _ in range(3)]
     assert color_pub.wait_for_subscribers() and depth_pub.wait_for_subscribers()
-    for colour, depth in zip(colours, depths, strict=True):
-        color_pub.put(Image.from_array(colour, "rgb8", frame_id="camera_color_optical"))
-        depth_pub.put(Image.from_array(depth, "z16", frame_id="camera_depth_optical"))
-        time.sleep(1 / 30)  # at the camera's rate: sensor topics drop under congestion by design (QoS drop)
+    # At the camera's rate; sensor topics drop under congestion by design (QoS drop), so a frame may be lost
+    # on a loaded machine: keep sending the three in turn (at most 1 s) until three of each have arrived,
+    # and check every one that did arrive bit for bit against the frame of its sequence number.
+    for i in range(30):
+        color_pub.put(Image.from_array(colours[i % 3], "rgb8", frame_id="camera_color_optical"))
+        depth_pub.put(Image.from_array(depths[i % 3], "z16", frame_id="camera_depth_optical"))
+        if done.wait(1 / 30):
+            break
     assert done.wait(5.0), {label: len(images) for label, images in received.items()}
     for label, sent in (("color", colours), ("depth", depths)):
-        images = received[label][:3]
-        assert [image.seq for image in images] == [1, 2, 3]
-        for image, expected in zip(images, sent, strict=True):
-            np.testing.assert_array_equal(image.array(), expected)
+        images = list(received[label])
+        seqs = [image.seq for image in images]
+        assert seqs == sorted(set(seqs)) and seqs[0] >= 1, seqs
+        for image in images:
+            np.testing.assert_array_equal(image.array(), sent[(image.seq - 1) % 3])
             assert image.recv_ns >= image.stamp_ns > 0
     assert received["depth"][0].frame_id == "camera_depth_optical" and received["depth"][0].depth_scale == 0.001
     for subscriber in subscribers:
