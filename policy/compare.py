@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-SUCCESS = "success"
+from safety.rules import Outcome
 
 
 class CompareError(ValueError):
@@ -34,11 +34,6 @@ class PairedResult:
     b_only: int
     p_value: float
     """Exact two-sided McNemar (binomial on the discordant episodes, p = 1/2)."""
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"scenario": self.scenario, "episodes": self.episodes, "a_success": self.a_success,
-                "b_success": self.b_success, "a_only": self.a_only, "b_only": self.b_only,
-                "p_value": self.p_value}
 
 
 def mcnemar_exact(a_only: int, b_only: int) -> float:
@@ -61,8 +56,8 @@ def paired(a: dict[str, Any], b: dict[str, Any]) -> PairedResult:
             raise CompareError(f"not the same episodes: {key} is {a.get(key)!r} in A and {b.get(key)!r} in B")
     if len(a["outcomes"]) != len(b["outcomes"]):
         raise CompareError(f"A has {len(a['outcomes'])} outcomes and B {len(b['outcomes'])}")
-    a_pass = [o == SUCCESS for o in a["outcomes"]]
-    b_pass = [o == SUCCESS for o in b["outcomes"]]
+    a_pass = [o == Outcome.SUCCESS.value for o in a["outcomes"]]
+    b_pass = [o == Outcome.SUCCESS.value for o in b["outcomes"]]
     n = len(a_pass)
     a_only = sum(x and not y for x, y in zip(a_pass, b_pass, strict=True))
     b_only = sum(y and not x for x, y in zip(a_pass, b_pass, strict=True))

@@ -305,6 +305,8 @@ def compare(
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the comparison as JSON here.")] = None,
 ) -> None:
     """Pair two evaluations episode by episode: where only one succeeded, and the exact McNemar p-value."""
+    from dataclasses import asdict
+
     from policy.compare import CompareError, compare_paths
 
     try:
@@ -318,7 +320,7 @@ def compare(
     console.print(f"A: {a}\nB: {b}\n" + "\n".join(rows), highlight=False, soft_wrap=True)
     if json_path:
         json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps({"a": str(a), "b": str(b), "rows": [r.as_dict() for r in results]}, indent=2))
+        json_path.write_text(json.dumps({"a": str(a), "b": str(b), "rows": [asdict(r) for r in results]}, indent=2))
 
 
 @app.command("render-scenarios")

@@ -34,6 +34,7 @@ def test_only_the_discordant_episodes_count() -> None:
     assert result.a_success == pytest.approx(3 / 6)
     assert result.b_success == pytest.approx(4 / 6)
     assert result.p_value == pytest.approx(mcnemar_exact(1, 2))
+    assert result.p_value == 1.0  # 1 against 2: twice P(X <= 1) for Binomial(3, 1/2) = 2 * 4 / 8, capped at 1
     assert result.episodes == 6 and result.scenario == "dynamic8"
 
 
