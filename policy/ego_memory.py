@@ -19,7 +19,8 @@ import math
 import numpy as np
 import torch
 
-from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S
+from policy.obstacle_tracker import track_forward
+from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S, AccelerationLimits
 from sim.d435 import D435Config
 from sim.observation import PROFILE_MAX_M
 
@@ -38,39 +39,20 @@ def sector_bearings(profile_bins: int, image_width: int = 80, hfov_deg: float | 
     return -centre_px / focal
 
 
-def egocentric_memory(
-    depth_history: torch.Tensor,
-    action_history: torch.Tensor,
-    valid: torch.Tensor,
-    sectors: int = EGO_SECTORS,
-    steps: int = EGO_STEPS,
-    tan_bearing: torch.Tensor | None = None,
-    period_s: float = CONTROL_PERIOD_S,
-    recency: bool = False,
-    mirrored: bool = False,
-) -> torch.Tensor:
-    """(B, T, P) nearness profiles, (B, T, 2) raw [v, w] actions, (B, T) 0/1 mask -> (B, sectors) nearness.
+def frame_poses(
+    action_history: torch.Tensor, valid: torch.Tensor, period_s: float = CONTROL_PERIOD_S,
+    accel: AccelerationLimits | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B, T, 2) [v, w] actions and (B, T) mask -> (B, T) heading, x, y of each frame in the first frame's
+    coordinates, by dead reckoning over the actions (row k's moves the robot from frame k-1 to frame k).
 
-    With `recency`, (B, 2 * sectors): the nearness map, then how lately something was seen in each direction
-    (1: in the present frame, 1/steps: in the oldest remembered one, 0: not at all). The nearest-point map
-    alone smears a moving obstacle into a trail with no direction; the recency along the trail says which
-    end it is at now, and so which way it is going.
-
-    `mirrored` rebuilds the map the shipped policy was trained on, which put each profile sector on the wrong
-    side of the optical axis (a sign slip: image column 0 is on the left, and it was placed on the right);
-    only so that policy acts as it was trained. A new map is never mirrored.
-
-    Row k's action is the one taken just before frame k (the env's and the policy service's order), so a
-    point of frame k reaches the present frame through the actions of rows k+1 .. T-1. Sector 0 looks straight
-    ahead; they go round anticlockwise. 0 where nothing was seen within 3 m in the last `steps` frames
-    (at most T).
-    """
-    batch, _length, bins = depth_history.shape
-    if tan_bearing is None:
-        tan_bearing = sector_bearings(bins)
-    tan_bearing = tan_bearing.to(depth_history.device, depth_history.dtype)
+    With `accel`, the base follows each command under those limits (as `sim.world` and the real base do),
+    from rest before the episode's first row, and each period moves at its mean velocity; without, it is
+    taken to run at the command at once (the shipped policy's map)."""
     v = action_history[..., 0] * valid * period_s
     turn = action_history[..., 1] * valid * period_s
+    if accel is not None:
+        v, turn = _tracked_displacements(action_history, valid, period_s, accel)
     # Pose of each frame in the first frame's coordinates: heading, then the midpoint-heading displacement.
     dtheta = turn[:, 1:]
     zero = torch.zeros_like(v[:, :1])
@@ -78,6 +60,49 @@ def egocentric_memory(
     heading_mid = theta[:, :-1] + dtheta / 2.0
     pos_x = torch.cat((zero, torch.cumsum(v[:, 1:] * torch.cos(heading_mid), dim=1)), dim=1)
     pos_y = torch.cat((zero, torch.cumsum(v[:, 1:] * torch.sin(heading_mid), dim=1)), dim=1)
+    return theta, pos_x, pos_y
+
+
+def _tracked_displacements(action_history: torch.Tensor, valid: torch.Tensor, period_s: float,
+                           accel: AccelerationLimits) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-row distance and turn of a base that tracks the commands under `accel` (B, T each).
+
+    One step per control period: the velocity moves towards the command by at most the limit times the
+    period, and the row's displacement is the period's mean velocity (exact for a ramp that does not reach
+    the command within the period, within a few mm otherwise)."""
+    commands = action_history * valid[..., None]
+    limit = torch.tensor([accel.linear_mps2, accel.angular_radps2], dtype=commands.dtype,
+                         device=commands.device) * period_s
+    velocity = torch.zeros_like(commands[:, 0])
+    rows = []
+    for k in range(commands.shape[1]):
+        # Before the episode's first row the robot stands: an invalid row resets the velocity to zero.
+        previous = velocity * valid[:, k : k + 1]
+        velocity = previous + torch.maximum(torch.minimum(commands[:, k] - previous, limit), -limit)
+        rows.append((previous + velocity) * (0.5 * period_s))
+    moved = torch.stack(rows, dim=1)
+    return moved[..., 0], moved[..., 1]
+
+
+def remembered_points(
+    depth_history: torch.Tensor,
+    action_history: torch.Tensor,
+    valid: torch.Tensor,
+    steps: int = EGO_STEPS,
+    tan_bearing: torch.Tensor | None = None,
+    period_s: float = CONTROL_PERIOD_S,
+    mirrored: bool = False,
+    accel: AccelerationLimits | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The profile sectors of the last `steps` frames as points in the present robot frame.
+
+    Returns x, y (forward, left), the range each was seen at (m) and 0/1 seen, each (B, steps, bins); the
+    last frame is the present one."""
+    _batch, _length, bins = depth_history.shape
+    if tan_bearing is None:
+        tan_bearing = sector_bearings(bins)
+    tan_bearing = tan_bearing.to(depth_history.device, depth_history.dtype)
+    theta, pos_x, pos_y = frame_poses(action_history, valid, period_s, accel)
     # The frames that are remembered, and their points in the robot frame of their time.
     near = depth_history[:, -steps:]
     seen = (near > 0.0).to(near.dtype) * valid[:, -steps:, None]
@@ -91,21 +116,85 @@ def egocentric_memory(
     now = theta[:, -1:, None]
     rel_x = world_x - pos_x[:, -1:, None]
     rel_y = world_y - pos_y[:, -1:, None]
-    x = (torch.cos(now) * rel_x + torch.sin(now) * rel_y).reshape(batch, -1)
-    y = (-torch.sin(now) * rel_x + torch.cos(now) * rel_y).reshape(batch, -1)
-    distance = torch.sqrt(x * x + y * y).clamp_min(1e-6)
-    nearness = (1.0 - distance / PROFILE_MAX_M).clamp(0.0, 1.0) * seen.reshape(batch, -1)
-    # Each point into the sector whose direction it is closest to (largest cosine), the nearest per sector.
-    angles = torch.arange(sectors, dtype=x.dtype, device=x.device) * (2.0 * math.pi / sectors)
-    cosine = (x[..., None] * torch.cos(angles) + y[..., None] * torch.sin(angles)) / distance[..., None]
-    member = (cosine >= cosine.amax(dim=-1, keepdim=True)).to(x.dtype)
-    nearest = (member * nearness[..., None]).amax(dim=1)
+    x = torch.cos(now) * rel_x + torch.sin(now) * rel_y
+    y = -torch.sin(now) * rel_x + torch.cos(now) * rel_y
+    return x, y, z, seen
+
+
+def egocentric_memory(
+    depth_history: torch.Tensor,
+    action_history: torch.Tensor,
+    valid: torch.Tensor,
+    sectors: int = EGO_SECTORS,
+    steps: int = EGO_STEPS,
+    tan_bearing: torch.Tensor | None = None,
+    period_s: float = CONTROL_PERIOD_S,
+    recency: bool = False,
+    mirrored: bool = False,
+    tracking: bool = False,
+) -> torch.Tensor:
+    """(B, T, P) nearness profiles, (B, T, 2) raw [v, w] actions, (B, T) 0/1 mask -> (B, sectors) nearness.
+
+    With `recency`, (B, 2 * sectors): the nearness map, then how lately something was seen in each direction
+    (1: in the present frame, 1/steps: in the oldest remembered one, 0: not at all). The nearest-point map
+    alone smears a moving obstacle into a trail with no direction; the recency along the trail says which
+    end it is at now, and so which way it is going.
+
+    With `tracking`, the map is followed by a second one in which each remembered point stands where its
+    obstacle should be now (`policy.obstacle_tracker`: blobs paired frame to frame give each small obstacle a
+    velocity, and its points go forward by it), and the dead reckoning of both models the base's
+    acceleration limits, on which that pairing depends. Both, because the forward map is right for walkers
+    that keep their course and wrong for the small arenas' Brownian cylinders, whose velocity is a random
+    walk that forgets itself within half a second; the network learns which to trust.
+
+    `mirrored` rebuilds the map the shipped policy was trained on, which put each profile sector on the wrong
+    side of the optical axis (a sign slip: image column 0 is on the left, and it was placed on the right);
+    only so that policy acts as it was trained. A new map is never mirrored.
+
+    Row k's action is the one taken just before frame k (the env's and the policy service's order), so a
+    point of frame k reaches the present frame through the actions of rows k+1 .. T-1. Sector 0 looks straight
+    ahead; they go round anticlockwise. 0 where nothing was seen within 3 m in the last `steps` frames
+    (at most T).
+    """
+    batch, _length, bins = depth_history.shape
+    x, y, z, seen = remembered_points(depth_history, action_history, valid, steps, tan_bearing, period_s,
+                                      mirrored, AccelerationLimits() if tracking else None)
+    nearest, nearness, member = _sector_map(x.reshape(batch, -1), y.reshape(batch, -1), seen.reshape(batch, -1),
+                                            sectors)
+    if tracking:
+        moved_x, moved_y, _velocity = track_forward(x, y, z, seen, period_s, sector_width_rad(bins))
+        moved, _nearness, _member = _sector_map(moved_x.reshape(batch, -1), moved_y.reshape(batch, -1),
+                                                seen.reshape(batch, -1), sectors, fast=True)
+        nearest = torch.cat((nearest, moved), dim=1)
     if not recency:
         return nearest
-    remembered = near.shape[1]
+    remembered = seen.shape[1]
     age_score = torch.arange(1, remembered + 1, dtype=x.dtype, device=x.device) / remembered
     point_score = ((nearness > 0.0).to(x.dtype).view(batch, remembered, bins) * age_score[:, None]).reshape(batch, -1)
     return torch.cat((nearest, (member * point_score[..., None]).amax(dim=1)), dim=1)
+
+
+def _sector_map(x: torch.Tensor, y: torch.Tensor, seen: torch.Tensor, sectors: int, fast: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B, N) points and 0/1 seen -> (B, sectors) nearest nearness, each point's nearness and its sector.
+
+    `fast` picks the sector by one matrix product of the unnormalised projections (the same sector but for
+    float ties); the shipped maps keep the cosines they were trained on."""
+    distance = torch.sqrt(x * x + y * y).clamp_min(1e-6)
+    nearness = (1.0 - distance / PROFILE_MAX_M).clamp(0.0, 1.0) * seen
+    # Each point into the sector whose direction it is closest to (largest cosine), the nearest per sector.
+    angles = torch.arange(sectors, dtype=x.dtype, device=x.device) * (2.0 * math.pi / sectors)
+    if fast:
+        cosine = torch.stack((x, y), dim=-1) @ torch.stack((torch.cos(angles), torch.sin(angles)))
+    else:
+        cosine = (x[..., None] * torch.cos(angles) + y[..., None] * torch.sin(angles)) / distance[..., None]
+    member = (cosine >= cosine.amax(dim=-1, keepdim=True)).to(x.dtype)
+    return (member * nearness[..., None]).amax(dim=1), nearness, member
+
+
+def sector_width_rad(profile_bins: int, hfov_deg: float | None = None) -> float:
+    """Angular width of one profile sector."""
+    return math.radians(hfov_deg if hfov_deg is not None else D435Config().hfov_deg) / profile_bins
 
 
 def surround_nearness(robot_pose: np.ndarray, obstacle_xy: np.ndarray, radius_m: float,

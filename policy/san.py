@@ -68,6 +68,9 @@ class SanConfig:
     """Frames the egocentric memory remembers (at most `history_len`)."""
     ego_recency: bool = False
     """The egocentric memory also says how lately each direction was seen (`egocentric_memory(recency=True)`)."""
+    ego_tracking: bool = False
+    """The egocentric memory also carries each remembered obstacle forward by its tracked velocity
+    (`egocentric_memory(tracking=True)`: a second map)."""
     ego_mirrored: bool = False
     """The shipped policy's egocentric map, with the sectors on the wrong side of the axis
     (`egocentric_memory(mirrored=True)`); a saved SAN with an egocentric memory and no such setting has it
@@ -127,7 +130,7 @@ class SelfAttentionNetwork(nn.Module):
         self.out_features = config.out_features
         # The egocentric memory's branch, added to the output (no bias: an empty map adds nothing), so a student
         # grown from one without it starts with `ego_out` at zero and acts as it did.
-        ego_inputs = config.ego_sectors * (2 if config.ego_recency else 1)
+        ego_inputs = config.ego_sectors * (1 + int(config.ego_recency) + int(config.ego_tracking))
         self.ego_embed = (nn.Sequential(nn.Linear(ego_inputs, config.ego_hidden), nn.ReLU())
                           if config.ego_sectors else None)
         self.ego_out = nn.Linear(config.ego_hidden, config.out_features, bias=False) if config.ego_sectors else None
@@ -178,7 +181,7 @@ class SelfAttentionNetwork(nn.Module):
         if self.ego_embed is not None:
             ego = egocentric_memory(depth_history, action_history, valid, self.config.ego_sectors,
                                     self.config.ego_steps, self.ego_tan_bearing, recency=self.config.ego_recency,
-                                    mirrored=self.config.ego_mirrored)
+                                    mirrored=self.config.ego_mirrored, tracking=self.config.ego_tracking)
             features = features + self.ego_out(self.ego_embed(ego))
         if self.memory_embed is not None:
             if target_memory is None:
