@@ -158,3 +158,13 @@ def test_a_recency_map_student_exports_and_agrees_with_torch(tmp_path):
     path = tmp_path / "recency.pt"
     save_policy(path, "san-td3", agent)
     assert compare_with_torch(path, export_onnx(path, tmp_path / "recency.onnx")) < 1e-4
+
+
+def test_a_tracking_map_student_exports_and_agrees_with_torch(tmp_path):
+    torch.set_num_threads(1)
+    agent = make_agent(TrainConfig(algo="san-td3", seed=7, ego_sectors=36, ego_tracking=True), ObservationSpec())
+    with torch.no_grad():  # make the branch count, so a wrong tracker in the graph would show
+        agent.encoder.san.ego_out.weight.normal_(0.0, 0.5)
+    path = tmp_path / "tracking.pt"
+    save_policy(path, "san-td3", agent)
+    assert compare_with_torch(path, export_onnx(path, tmp_path / "tracking.onnx")) < 1e-4
