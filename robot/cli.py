@@ -595,6 +595,36 @@ def bench_policy_cmd(
         json_path.write_text(json.dumps(result, indent=2))
 
 
+@bench_app.command("memory")
+def bench_memory_cmd(
+    scenario: Annotated[str, typer.Option()] = "crossing8",
+    episodes: Annotated[int, typer.Option(min=1)] = 20,
+    seed: Annotated[int, typer.Option()] = 0,
+    policy: Annotated[str | None, typer.Option(help="The driving controller (default: the shipped policy).")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json")] = None,
+) -> None:
+    """How near the egocentric memory's points are to where obstacles out of view are now: as seen, and
+    carried forward by the obstacle tracker (`--ego-tracking`)."""
+    from policy.memory_bench import bench_memory
+
+    _scenario_or_exit(scenario)
+    result = bench_memory(scenario, episodes, seed=seed, policy=_resolve_policy(policy) if policy else None)
+    table = Table(title=f"sanav bench memory ({scenario}, {episodes} episodes, seed {seed})")
+    table.add_column("map")
+    for column in ("obstacles scored", "median error (m)", "within 0.15 m", "within 0.3 m", "ghost share"):
+        table.add_column(column, justify="right")
+    for name in ("plain", "tracked"):
+        row = result[name]
+        table.add_row(name, f"{row['obstacles_scored']:.0f}", f"{row['median_error_m']:.3f}",
+                      f"{row['within_0.15_m']:.3f}", f"{row['within_0.3_m']:.3f}", f"{row['ghost_share']:.3f}")
+    console.print(table)
+    velocity = result["tracker velocity"]
+    console.print(f"tracker velocity on {velocity['points']:.0f} present-frame points on obstacles: median error "
+                  f"{velocity['median_error_mps']:.3f} m/s (median true speed {velocity['median_true_speed_mps']:.3f} m/s)")
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=2))
+
+
 @bench_app.command("safety")
 def bench_safety_cmd(
     trials: Annotated[int, typer.Option(help="Collision trials through real processes.")] = 200,

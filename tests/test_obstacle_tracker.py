@@ -144,3 +144,16 @@ def test_a_student_with_a_tracking_map_reads_both_maps() -> None:
     assert agent.encoder.san.ego_embed[0].in_features == 2 * EGO_SECTORS
     assert agent.encoder.san.config.ego_steps == EGO_STEPS
     assert sector_bearings(PROFILE_BINS).shape == (PROFILE_BINS,)
+
+
+def test_the_memory_bench_scores_both_maps_against_the_simulator() -> None:
+    from policy.memory_bench import bench_memory
+
+    result = bench_memory("crossing8", episodes=2, seed=0, policy="scripted")
+    for name in ("plain", "tracked"):
+        row = result[name]
+        assert row["obstacles_scored"] == result["plain"]["obstacles_scored"], "both maps score the same obstacles"
+        for key in ("within_0.15_m", "within_0.3_m", "ghost_share"):
+            assert 0.0 <= row[key] <= 1.0 or math.isnan(row[key])
+    assert result["tracker velocity"]["points"] > 0
+    assert result["tracker velocity"]["median_true_speed_mps"] > 0.1, "crossing8's cylinders walk"
