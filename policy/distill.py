@@ -506,9 +506,11 @@ class Distiller:
             if ((config.depth_memory and san_config.depth_bins == 0) or config.ego_sectors > san_config.ego_sectors
                     or (config.target_memory and not san_config.target_memory)):
                 before = {name for name, _ in self.agent.encoder.named_parameters()}
+                # Without --ego-memory, a student's own egocentric memory keeps its shape (None: unchanged).
+                ego_shape = ((config.ego_steps, config.ego_recency, config.ego_tracking) if config.ego_sectors
+                             else (None, None, None))
                 self.agent = grow_depth_memory(self.agent, max(config.ego_sectors, san_config.ego_sectors),
-                                               config.target_memory, config.ego_steps, config.ego_recency,
-                                               config.ego_tracking)
+                                               config.target_memory, *ego_shape)
                 grown = {name for name, _ in self.agent.encoder.named_parameters()} - before
         else:
             train_config = TrainConfig(algo="san-td3", seed=config.seed, cnn=config.cnn,

@@ -46,12 +46,14 @@ def frame_poses(
     """(B, T, 2) [v, w] actions and (B, T) mask -> (B, T) heading, x, y of each frame in the first frame's
     coordinates, by dead reckoning over the actions (row k's moves the robot from frame k-1 to frame k).
 
-    With `accel`, the base follows each command under those limits (as `sim.world` and the real base do),
-    from rest before the episode's first row, and each period moves at its mean velocity; without, it is
-    taken to run at the command at once (the shipped policy's map)."""
-    v = action_history[..., 0] * valid * period_s
-    turn = action_history[..., 1] * valid * period_s
-    if accel is not None:
+    With `accel`, the base follows each command under those limits (as `sim.world` does, the same limit
+    speeding up and slowing down), from rest before the episode's first row, at the first row's command
+    where the window starts mid-episode, and each period moves at its mean velocity; without, it is taken to
+    run at the command at once (the shipped policy's map)."""
+    if accel is None:
+        v = action_history[..., 0] * valid * period_s
+        turn = action_history[..., 1] * valid * period_s
+    else:
         v, turn = _tracked_displacements(action_history, valid, period_s, accel)
     # Pose of each frame in the first frame's coordinates: heading, then the midpoint-heading displacement.
     dtheta = turn[:, 1:]
@@ -73,7 +75,7 @@ def _tracked_displacements(action_history: torch.Tensor, valid: torch.Tensor, pe
     commands = action_history * valid[..., None]
     limit = torch.tensor([accel.linear_mps2, accel.angular_radps2], dtype=commands.dtype,
                          device=commands.device) * period_s
-    velocity = torch.zeros_like(commands[:, 0])
+    velocity = commands[:, 0].clone()  # a window that starts mid-episode: taken as running at its first command
     rows = []
     for k in range(commands.shape[1]):
         # Before the episode's first row the robot stands: an invalid row resets the velocity to zero.

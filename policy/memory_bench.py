@@ -2,8 +2,8 @@
 
 The student steers round what its map shows; an obstacle that left the view is only as safe as its place in
 the map is right. This drives a policy through a scenario and, at every step, scores the remembered points
-(`policy.ego_memory.remembered_points`) against the simulator's ground truth, as they are (the map the
-shipped policy reads) and carried forward by the tracker (`policy.obstacle_tracker`, the `--ego-tracking`
+(`policy.ego_memory.remembered_points`) against the simulator's ground truth, as they are (the map a new
+student reads; the shipped policy's is its mirror image, "The egocentric map's side, mended") and carried forward by the tracker (`policy.obstacle_tracker`, the `--ego-tracking`
 map):
 
 - for each obstacle out of the view (more than 40 degrees off the heading), within 1.5 m and inside the view

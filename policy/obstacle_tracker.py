@@ -35,14 +35,12 @@ PAIR_SLACK_M = 0.1
 TRACK_LAG = 4
 """Frames between the two blobs whose displacement is a velocity: 0.4 s, long enough for the bearing steps
 of the 16 sectors (about 0.07 m at 1 m) to be small against a 0.2-0.4 m/s cylinder's motion."""
-MAX_AGE_S = 1.5
-"""No point goes forward by more than this many seconds of its velocity (the 1.5 s map's oldest frame): a
-longer memory would carry a stale velocity further than it is worth."""
-
-
 BLOB_SLOTS = 8
 """Blobs tracked per frame, from sector 0 on; more than 8 distinct things in a 69 degree view are rare, and
 one beyond them keeps its place (no velocity)."""
+MAX_AGE_S = 1.5
+"""No point goes forward by more than this many seconds of its velocity (the 1.5 s map's oldest frame): a
+longer memory would carry a stale velocity further than it is worth."""
 
 
 def blob_membership(range_m: torch.Tensor, seen: torch.Tensor, jump_m: float = JUMP_M,
@@ -71,8 +69,8 @@ def track_forward(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Points of S frames in the present robot frame -> the same points carried to where they should be now.
 
-    `x`, `y`, `range_m`, `seen`: (B, S, bins), frame S-1 the present one, `range_m` the range each point was
-    seen at. Returns the moved (x, y) and (B, S, bins, 2) the velocity each point was given (m/s, present frame).
+    `x`, `y`, `range_m`, `seen`: (B, S, bins), frame S-1 the present one, `range_m` the depth each point was
+    seen at (along the optical axis: a blob's width, taken at it, is up to 18 % short at the view's edge). Returns the moved (x, y) and (B, S, bins, 2) the velocity each point was given (m/s, present frame).
     """
     batch, frames, bins = x.shape
     member = blob_membership(range_m, seen)  # (B, S, bins, blobs)
@@ -98,7 +96,7 @@ def track_forward(
         forward = min(lag, frames - lag)
         ahead = _paired_velocity(distance[:, :forward].transpose(-1, -2), dx[:, :forward].transpose(-1, -2),
                                  dy[:, :forward].transpose(-1, -2), movable[:, :forward], lag * period_s, dim=-1)
-        unpaired = torch.zeros_like(back[:, : lag - forward])
+        unpaired = torch.zeros(batch, lag - forward, blob_velocity_slots(member), 2, dtype=x.dtype, device=x.device)
         blob_velocity = torch.cat((ahead, unpaired, back), dim=1)  # (B, S, blobs, 2)
         velocity = torch.einsum("bsjc,bscd->bsjd", member, blob_velocity)
     age = torch.arange(frames - 1, -1, -1, dtype=x.dtype, device=x.device) * period_s
@@ -106,10 +104,15 @@ def track_forward(
     return x + velocity[..., 0] * age, y + velocity[..., 1] * age, velocity
 
 
+def blob_velocity_slots(member: torch.Tensor) -> int:
+    """Blob slots of a membership tensor (its last dimension)."""
+    return member.shape[-1]
+
+
 def _paired_velocity(distance: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor, movable: torch.Tensor,
                      lag_s: float, dim: int) -> torch.Tensor:
-    """(B, K, blobs, candidates) distances and displacements (row blob minus candidate) -> (B, K, blobs, 2)
-    velocity of each movable row blob from its nearest candidate within the gate; zero where none is."""
+    """(B, K, blobs, candidates) distances and displacements (the later blob minus the earlier) -> (B, K,
+    blobs, 2) velocity of each movable row blob from its nearest candidate within the gate; zero where none is."""
     nearest = distance.amin(dim=dim, keepdim=True)
     chosen = (distance <= nearest).to(distance.dtype)
     chosen = chosen / chosen.sum(dim=dim, keepdim=True).clamp_min(1.0)

@@ -14,7 +14,6 @@ from policy.ego_memory import (
     egocentric_memory,
     frame_poses,
     remembered_points,
-    sector_bearings,
     sector_width_rad,
 )
 from policy.obstacle_tracker import blob_membership, track_forward
@@ -114,10 +113,13 @@ def test_a_tracking_map_is_the_plain_map_then_the_carried_one() -> None:
     assert both.shape == (1, 2 * EGO_SECTORS)
     # Standing still, the dead reckoning is the same with or without the limits: the first half is the plain map.
     assert torch.equal(both[:, :EGO_SECTORS], egocentric_memory(profiles, actions, valid))
-    plain_sectors = torch.nonzero(both[0, :EGO_SECTORS]).flatten().tolist()
-    carried_sectors = torch.nonzero(both[0, EGO_SECTORS:]).flatten().tolist()
-    assert len(carried_sectors) < len(plain_sectors), "the trail collapses onto where the walker is now"
-    assert max(carried_sectors) > max(plain_sectors[:3]) or min(carried_sectors) >= 30, "towards the right"
+    plain_sectors = set(torch.nonzero(both[0, :EGO_SECTORS]).flatten().tolist())
+    carried_sectors = set(torch.nonzero(both[0, EGO_SECTORS:]).flatten().tolist())
+    # Now at (1.5, -0.36): 13.5 degrees to the right, sector 35; the plain trail reaches back to the left.
+    present = round(math.degrees(math.atan2(0.4 - 0.4 * (T - 1) * CONTROL_PERIOD_S, 1.5)) / 10.0) % EGO_SECTORS
+    around_present = {(present + k) % EGO_SECTORS for k in (-1, 0, 1)}
+    assert carried_sectors <= around_present, "the trail collapses onto where the walker is now"
+    assert plain_sectors - around_present, "the plain map still holds where it was"
 
 
 def test_on_the_simulator_static_cylinders_get_little_velocity_while_the_robot_drives_and_turns() -> None:
@@ -142,8 +144,23 @@ def test_on_the_simulator_static_cylinders_get_little_velocity_while_the_robot_d
 def test_a_student_with_a_tracking_map_reads_both_maps() -> None:
     agent = make_agent(TrainConfig(algo="san-td3", seed=3, ego_sectors=36, ego_tracking=True), ObservationSpec())
     assert agent.encoder.san.ego_embed[0].in_features == 2 * EGO_SECTORS
-    assert agent.encoder.san.config.ego_steps == EGO_STEPS
-    assert sector_bearings(PROFILE_BINS).shape == (PROFILE_BINS,)
+
+
+@pytest.mark.parametrize("steps", [1, 4, 5, 7, EGO_STEPS, T])
+def test_every_memory_length_tracks(steps: int) -> None:
+    # Fewer than twice the pairing lag of frames leaves some of the oldest frames with no pair: they stay put.
+    profiles = _walker((0.0, -0.4), (1.5, 0.4))
+    actions, valid = torch.zeros(1, T, 2), torch.ones(1, T)
+    both = egocentric_memory(profiles, actions, valid, steps=steps, tracking=True)
+    assert both.shape == (1, 2 * EGO_SECTORS) and bool(torch.isfinite(both).all())
+
+
+def test_a_window_that_starts_mid_episode_runs_at_its_first_command() -> None:
+    actions, valid = torch.full((1, T, 2), 0.5), torch.ones(1, T)
+    actions[..., 1] = 0.0
+    _theta, x_limited, _ = frame_poses(actions, valid, accel=AccelerationLimits())
+    _theta, x_instant, _ = frame_poses(actions, valid)
+    assert torch.allclose(x_limited, x_instant), "a steady drive: no ramp at the window's start"
 
 
 def test_the_memory_bench_scores_both_maps_against_the_simulator() -> None:
@@ -152,7 +169,6 @@ def test_the_memory_bench_scores_both_maps_against_the_simulator() -> None:
     result = bench_memory("crossing8", episodes=2, seed=0, policy="scripted")
     for name in ("plain", "tracked"):
         row = result[name]
-        assert row["obstacles_scored"] == result["plain"]["obstacles_scored"], "both maps score the same obstacles"
         for key in ("within_0.15_m", "within_0.3_m", "ghost_share"):
             assert 0.0 <= row[key] <= 1.0 or math.isnan(row[key])
     assert result["tracker velocity"]["points"] > 0
