@@ -98,8 +98,8 @@ def remembered_points(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The profile sectors of the last `steps` frames as points in the present robot frame.
 
-    Returns x, y (forward, left), the range each was seen at (m) and 0/1 seen, each (B, steps, bins); the
-    last frame is the present one."""
+    Returns x, y (forward, left), the depth each was seen at (m, along the optical axis) and 0/1 seen, each
+    (B, steps, bins); the last frame is the present one."""
     _batch, _length, bins = depth_history.shape
     if tan_bearing is None:
         tan_bearing = sector_bearings(bins)
@@ -166,7 +166,7 @@ def egocentric_memory(
     if tracking:
         moved_x, moved_y, _velocity = track_forward(x, y, z, seen, period_s, sector_width_rad(bins))
         moved, _nearness, _member = _sector_map(moved_x.reshape(batch, -1), moved_y.reshape(batch, -1),
-                                                seen.reshape(batch, -1), sectors, fast=True)
+                                                seen.reshape(batch, -1), sectors)
         nearest = torch.cat((nearest, moved), dim=1)
     if not recency:
         return nearest
@@ -176,20 +176,14 @@ def egocentric_memory(
     return torch.cat((nearest, (member * point_score[..., None]).amax(dim=1)), dim=1)
 
 
-def _sector_map(x: torch.Tensor, y: torch.Tensor, seen: torch.Tensor, sectors: int, fast: bool = False
+def _sector_map(x: torch.Tensor, y: torch.Tensor, seen: torch.Tensor, sectors: int
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(B, N) points and 0/1 seen -> (B, sectors) nearest nearness, each point's nearness and its sector.
-
-    `fast` picks the sector by one matrix product of the unnormalised projections (the same sector but for
-    float ties); the shipped maps keep the cosines they were trained on."""
+    """(B, N) points and 0/1 seen -> (B, sectors) nearest nearness, each point's nearness and its sector."""
     distance = torch.sqrt(x * x + y * y).clamp_min(1e-6)
     nearness = (1.0 - distance / PROFILE_MAX_M).clamp(0.0, 1.0) * seen
     # Each point into the sector whose direction it is closest to (largest cosine), the nearest per sector.
     angles = torch.arange(sectors, dtype=x.dtype, device=x.device) * (2.0 * math.pi / sectors)
-    if fast:
-        cosine = torch.stack((x, y), dim=-1) @ torch.stack((torch.cos(angles), torch.sin(angles)))
-    else:
-        cosine = (x[..., None] * torch.cos(angles) + y[..., None] * torch.sin(angles)) / distance[..., None]
+    cosine = (x[..., None] * torch.cos(angles) + y[..., None] * torch.sin(angles)) / distance[..., None]
     member = (cosine >= cosine.amax(dim=-1, keepdim=True)).to(x.dtype)
     return (member * nearness[..., None]).amax(dim=1), nearness, member
 

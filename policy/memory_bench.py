@@ -3,7 +3,8 @@
 The student steers round what its map shows; an obstacle that left the view is only as safe as its place in
 the map is right. This drives a policy through a scenario and, at every step, scores the remembered points
 (`policy.ego_memory.remembered_points`) against the simulator's ground truth, as they are (the map a new
-student reads; the shipped policy's is its mirror image, "The egocentric map's side, mended") and carried forward by the tracker (`policy.obstacle_tracker`, the `--ego-tracking`
+student reads; the shipped policy's is its mirror image, "The egocentric map's side, mended") and carried
+forward by the tracker (`policy.obstacle_tracker`, the `--ego-tracking`
 map):
 
 - for each obstacle out of the view (more than 40 degrees off the heading), within 1.5 m and inside the view
@@ -55,11 +56,10 @@ class MapScore:
         }
 
 
-def _robot_frame(pose: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    x, y, yaw = (float(v) for v in pose)
+def _world_to_robot(yaw: float) -> np.ndarray:
+    """R such that a world vector (row) times R is the same vector in the robot frame; robot times R.T: world."""
     c, s = math.cos(yaw), math.sin(yaw)
-    rel = np.asarray(xy, float).reshape(-1, 2) - (x, y)
-    return np.stack((c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]), axis=-1)
+    return np.array([[c, -s], [s, c]])
 
 
 def bench_memory(scenario: str, episodes: int, seed: int = 0, policy: str | None = None) -> dict[str, dict[str, float]]:
@@ -85,8 +85,9 @@ def bench_memory(scenario: str, episodes: int, seed: int = 0, policy: str | None
         step = 0
         while True:
             truth = env.privileged_state()
-            pose, obstacle_xy = truth["robot_pose"], truth["obstacle_xy"]
-            local = _robot_frame(pose, obstacle_xy)
+            pose, obstacle_xy = truth["robot_pose"], np.asarray(truth["obstacle_xy"], float).reshape(-1, 2)
+            rotation = _world_to_robot(float(pose[2]))
+            local = (obstacle_xy - pose[:2]) @ rotation
             bearing = np.degrees(np.arctan2(local[:, 1], local[:, 0]))
             distance = np.hypot(local[:, 0], local[:, 1])
             for index in np.flatnonzero((np.abs(bearing) < env.camera.hfov_deg / 2.0) & (distance < 3.0)):
@@ -102,16 +103,12 @@ def bench_memory(scenario: str, episodes: int, seed: int = 0, policy: str | None
             for name, (px, py) in (("plain", (plain_x, plain_y)), ("tracked", (moved_x, moved_y))):
                 points = np.stack((px[0].numpy()[mask], py[0].numpy()[mask]), axis=-1)
                 if len(points):
-                    _score_points(scores[name], points, local, scored, pose, obstacle_xy, radius, walls)
+                    _score_points(scores[name], points, local, scored, points @ rotation.T + pose[:2], radius, walls)
             # The tracker's velocities on the present frame's points that lie on an obstacle.
             now_points = np.stack((x[0, -1].numpy(), y[0, -1].numpy()), axis=-1)[mask[-1]]
             now_velocity = velocity[0, -1].numpy()[mask[-1]]
             if len(now_points) and len(local):
-                world_velocity = np.asarray(truth["obstacle_vel"], float).reshape(-1, 2)
-                yaw = float(pose[2])
-                c, s = math.cos(yaw), math.sin(yaw)
-                true_local = np.stack((c * world_velocity[:, 0] + s * world_velocity[:, 1],
-                                       -s * world_velocity[:, 0] + c * world_velocity[:, 1]), axis=-1)
+                true_local = np.asarray(truth["obstacle_vel"], float).reshape(-1, 2) @ rotation
                 gaps = np.linalg.norm(now_points[:, None] - local[None], axis=-1) - radius
                 nearest = gaps.argmin(axis=1)
                 on_surface = gaps[np.arange(len(now_points)), nearest] < ON_SURFACE_M
@@ -141,17 +138,15 @@ def _wall_distance(points: np.ndarray, walls: np.ndarray) -> np.ndarray:
     return np.min(np.linalg.norm(points[:, None] - closest, axis=-1), axis=1) - WALL_THICKNESS_M / 2.0
 
 
-def _score_points(score: MapScore, points: np.ndarray, local: np.ndarray, scored: list[int], pose: np.ndarray,
-                  obstacle_xy: np.ndarray, radius: float, walls: np.ndarray) -> None:
+def _score_points(score: MapScore, points: np.ndarray, local: np.ndarray, scored: list[int], world: np.ndarray,
+                  radius: float, walls: np.ndarray) -> None:
+    """Score one map's points (robot frame, and the same in the world frame) against the obstacles (robot frame)."""
     for index in scored:
         score.errors_m.append(float(np.min(np.linalg.norm(points - local[index], axis=1))))
     near = np.hypot(points[:, 0], points[:, 1]) < NEAR_M
     if not near.any():
         return
-    x, y, yaw = (float(v) for v in pose)
-    c, s = math.cos(yaw), math.sin(yaw)
-    world = np.stack((x + c * points[near, 0] - s * points[near, 1], y + s * points[near, 0] + c * points[near, 1]), -1)
-    to_wall = _wall_distance(world, walls)
-    to_obstacle = (np.min(np.linalg.norm(world[:, None] - np.asarray(obstacle_xy)[None], axis=-1), axis=1) - radius
-                   if len(obstacle_xy) else np.full(len(world), np.inf))
+    to_wall = _wall_distance(world[near], walls)
+    to_obstacle = (np.min(np.linalg.norm(points[near][:, None] - local[None], axis=-1), axis=1) - radius
+                   if len(local) else np.full(int(near.sum()), np.inf))
     score.ghost_shares.append(float(np.mean(np.minimum(to_wall, to_obstacle) > GHOST_M)))

@@ -70,7 +70,8 @@ def track_forward(
     """Points of S frames in the present robot frame -> the same points carried to where they should be now.
 
     `x`, `y`, `range_m`, `seen`: (B, S, bins), frame S-1 the present one, `range_m` the depth each point was
-    seen at (along the optical axis: a blob's width, taken at it, is up to 18 % short at the view's edge). Returns the moved (x, y) and (B, S, bins, 2) the velocity each point was given (m/s, present frame).
+    seen at (along the optical axis: a blob's width, taken at it, is up to 18 % short at the view's edge).
+    Returns the moved (x, y) and (B, S, bins, 2) the velocity each point was given (m/s, present frame).
     """
     batch, frames, bins = x.shape
     member = blob_membership(range_m, seen)  # (B, S, bins, blobs)
@@ -96,17 +97,12 @@ def track_forward(
         forward = min(lag, frames - lag)
         ahead = _paired_velocity(distance[:, :forward].transpose(-1, -2), dx[:, :forward].transpose(-1, -2),
                                  dy[:, :forward].transpose(-1, -2), movable[:, :forward], lag * period_s, dim=-1)
-        unpaired = torch.zeros(batch, lag - forward, blob_velocity_slots(member), 2, dtype=x.dtype, device=x.device)
+        unpaired = torch.zeros(batch, lag - forward, member.shape[-1], 2, dtype=x.dtype, device=x.device)
         blob_velocity = torch.cat((ahead, unpaired, back), dim=1)  # (B, S, blobs, 2)
         velocity = torch.einsum("bsjc,bscd->bsjd", member, blob_velocity)
     age = torch.arange(frames - 1, -1, -1, dtype=x.dtype, device=x.device) * period_s
     age = age.clamp(max=max_age_s)[None, :, None]
     return x + velocity[..., 0] * age, y + velocity[..., 1] * age, velocity
-
-
-def blob_velocity_slots(member: torch.Tensor) -> int:
-    """Blob slots of a membership tensor (its last dimension)."""
-    return member.shape[-1]
 
 
 def _paired_velocity(distance: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor, movable: torch.Tensor,

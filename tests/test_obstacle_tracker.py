@@ -44,8 +44,8 @@ def _profile_of(points_xy: list[tuple[float, float]], radius_m: float = 0.05) ->
 
 def _walker(velocity: tuple[float, float], start: tuple[float, float], frames: int = T) -> torch.Tensor:
     """(1, frames, bins) profiles of one cylinder walking at `velocity` past a robot that stands still."""
-    rows = [_profile_of([(start[0] + velocity[0] * k * CONTROL_PERIOD_S, start[1] + velocity[1] * k * CONTROL_PERIOD_S)])
-            for k in range(frames)]
+    step_x, step_y = velocity[0] * CONTROL_PERIOD_S, velocity[1] * CONTROL_PERIOD_S
+    rows = [_profile_of([(start[0] + step_x * k, start[1] + step_y * k)]) for k in range(frames)]
     return torch.as_tensor(np.stack(rows))[None]
 
 
