@@ -468,7 +468,8 @@ def plot_runs(runs: list[tuple[str, Path] | tuple[str, Path, float]], out: Path)
     import matplotlib.pyplot as plt
 
     # The right panel (training success against steps) only when an RL run has a training log to fill it.
-    with_rl = any((Path(run_dir) / "train_log.csv").is_file() for _label, run_dir, *_ in runs)
+    with_rl = any((Path(run_dir) / name).is_file() for _label, run_dir, *_ in runs
+                  for name in ("train_log.csv", "ppo_log.csv"))
     fig, axes = plt.subplots(1, 2 if with_rl else 1, figsize=(11 if with_rl else 6, 3.8), squeeze=False)
     ax1, ax2 = axes[0, 0], (axes[0, 1] if with_rl else None)
     for label, run_dir, *shift in runs:
@@ -483,6 +484,19 @@ def plot_runs(runs: list[tuple[str, Path] | tuple[str, Path, float]], out: Path)
             key = next(k for k in rounds[0] if k.startswith("eval_success_"))
             ax1.plot([offset_min + float(r["wall_clock_s"]) / 60 for r in rounds], [float(r[key]) for r in rounds], "s-", ms=3,
                      label=f"{label} ({key.removeprefix('eval_success_')})")
+        ppo = _read_csv(run_dir / "ppo_log.csv")
+        if ppo:  # a PPO fine-tune (policy/ppo_finetune.py): its judge, and its sampled training episodes' success
+            judged = [r for r in ppo if r[next(k for k in r if k.startswith("eval_success_"))] not in ("", "nan")]
+            key = next(k for k in ppo[0] if k.startswith("eval_success_"))
+            ax1.plot([offset_min + float(r["wall_clock_s"]) / 60 for r in judged], [float(r[key]) for r in judged],
+                     "^-", ms=3, label=f"{label} ({key.removeprefix('eval_success_')})")
+            if ax2 is not None:
+                steps = np.array([int(r["env_steps"]) for r in ppo])
+                wins = np.array([float(r["success"]) * int(r["episodes"]) for r in ppo])
+                episodes = np.array([int(r["episodes"]) for r in ppo], float)
+                k = max(1, min(20, len(ppo) // 5))
+                rolling = np.convolve(wins, np.ones(k), "valid") / np.maximum(np.convolve(episodes, np.ones(k), "valid"), 1)
+                ax2.plot(steps[k - 1 :], rolling, label=f"{label} (sampled, {k} iterations)")
         train = _read_csv(run_dir / "train_log.csv")
         if train and ax2 is not None:
             steps = np.array([int(r["env_steps"]) for r in train]) if "env_steps" in train[0] else np.arange(len(train))
@@ -495,7 +509,7 @@ def plot_runs(runs: list[tuple[str, Path] | tuple[str, Path, float]], out: Path)
     ax1.legend(fontsize=7)
     if ax2 is not None:
         ax2.set_xlabel("environment steps")
-        ax2.set_ylabel("training success (curriculum)")
+        ax2.set_ylabel("training success (rolling)")
         ax2.set_ylim(-0.02, 1.02)
         if ax2.lines:
             ax2.legend(fontsize=7)

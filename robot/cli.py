@@ -440,6 +440,42 @@ def distill(
     console.print(distiller.run())
 
 
+@app.command()
+def finetune(
+    run_dir: Annotated[Path, typer.Option(help="Run folder: policy.pt, iterN_policy.pt, ppo_log.csv, ppo_checkpoint.pt.")] = Path("runs/ppo"),
+    init_from: Annotated[Path, typer.Option(help="The grid student to fine-tune (sanav distill --grid-actions); also the KL anchor.")] = Path("policy/shipped/san_td3.pt"),
+    iterations: Annotated[int, typer.Option(help="PPO iterations (each: --rollout-steps per scenario slot, then the updates).")] = 1000,
+    hours: Annotated[float | None, typer.Option(help="Stop after this wall-clock budget.")] = None,
+    seed: Annotated[int, typer.Option()] = 0,
+    slots: Annotated[str | None, typer.Option(help="Comma-separated scenarios stepped side by side, one env each (a scenario named twice gets twice the steps); default: 3 x dynamic12, 3 x dynamic8, 2 x dynamic4, static4, room_static, crossing8, room_crossing.")] = None,
+    rollout_steps: Annotated[int, typer.Option(help="Steps per env per iteration.")] = 256,
+    lr: Annotated[float, typer.Option(help="Adam rate of the student (encoder and actor).")] = 1e-5,
+    kl_weight: Annotated[float, typer.Option(help="Weight of the KL pull towards --init-from (0: off).")] = 0.05,
+    temperature: Annotated[float, typer.Option(help="The student acts by sampling softmax(scores / T) while it learns.")] = 0.5,
+    reward: Annotated[str, typer.Option(help="paper (the env's reward, sim/reward.py) or progress (its step, progress and terminal terms only).")] = "paper",
+    num_threads: Annotated[int, typer.Option(help="torch threads.")] = 2,
+    eval_every: Annotated[int, typer.Option(help="Judge (and keep iterN_policy.pt) every N iterations; 0: never.")] = 10,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --run-dir (same settings; --iterations, --hours, --num-threads, --eval-every may change).")] = False,
+) -> None:
+    """Fine-tune a distilled grid student with PPO on the task's reward, an asymmetric critic and a KL pull."""
+    from policy.ppo_finetune import DEFAULT_SLOTS, PpoConfig, PpoFinetuner
+
+    if not init_from.is_file():
+        _fail(f"finetune: --init-from {init_from}: no such file")
+    try:
+        cfg = PpoConfig(init_from=str(init_from), iterations=iterations, hours=hours, seed=seed,
+                        slots=tuple(s.strip() for s in slots.split(",")) if slots else DEFAULT_SLOTS,
+                        rollout_steps=rollout_steps, lr=lr, kl_weight=kl_weight, temperature=temperature, reward=reward,
+                        num_threads=num_threads, eval_every=eval_every)
+        for name in set(cfg.slots):
+            _scenario_or_exit(name)
+        finetuner = PpoFinetuner(cfg, run_dir, resume=resume)
+    except ValueError as exc:
+        _fail(f"finetune: {exc}")
+    _interrupt_on_sigterm()
+    console.print(finetuner.run())
+
+
 @app.command("plot-runs")
 def plot_runs_cmd(
     runs: Annotated[list[str], typer.Argument(help="LABEL=RUN_DIR[@MINUTES] (train or distill run folders; @ shifts the clock).")],
