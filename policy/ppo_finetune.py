@@ -16,6 +16,7 @@ on a fitted value, and several scenarios stepped side by side so one batched for
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -43,7 +44,7 @@ DEFAULT_SLOTS = ("dynamic12", "dynamic12", "dynamic12", "dynamic8", "dynamic8", 
                  "static4", "room_static", "crossing8", "room_crossing")
 """One env per entry, stepped side by side: the weight each scenario gets (the dynamic arenas, where the
 targets are short, most; one of each other kind so what the student already does there is kept)."""
-RESUMABLE_FIELDS = ("iterations", "hours", "num_threads", "eval_every")
+RESUMABLE_FIELDS = ("iterations", "hours", "num_threads", "eval_every", "workers")
 REWARDS = ("paper", "progress")
 """`paper`: the env's reward as TD3 trains on it (sim/reward.py). `progress`: only its step penalty, progress
 towards the target and the terminal rewards: the paper's view and risk terms pay for keeping the target in
@@ -80,6 +81,8 @@ class PpoConfig:
     reward_scale: float = 0.1
     max_grad_norm: float = 0.5
     num_threads: int = 2
+    workers: int = 1
+    """Processes that step the env slots (slot i in worker i mod workers); 1: in this process."""
     eval_every: int = 10
     eval_episodes: int = 50
     eval_scenario: str = "dynamic8"
@@ -89,6 +92,8 @@ class PpoConfig:
             raise ValueError("slots: at least one scenario to train on")
         if self.reward not in REWARDS:
             raise ValueError(f"reward {self.reward!r}: one of {', '.join(REWARDS)}")
+        if not 1 <= self.workers <= len(self.slots):
+            raise ValueError(f"workers {self.workers}: 1 to the {len(self.slots)} slots")
         if self.temperature <= 0:
             raise ValueError(f"temperature {self.temperature}: must be above 0")
         for name in ("rollout_steps", "epochs", "minibatch", "iterations"):
@@ -149,12 +154,123 @@ def _stack(observations: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {key: np.stack([o[key] for o in observations]) for key in observations[0]}
 
 
+def _reward_config(name: str) -> RewardConfig:
+    if name == "paper":
+        return RewardConfig()
+    return RewardConfig(view_visible=0.0, view_lost=0.0, centre_gain=0.0, obstacle_gain=0.0, risk_gain=0.0)
+
+
+def log_probs(encoder, actor, obs: dict[str, torch.Tensor], temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(features, log-probabilities of the grid's commands) of the acting distribution; the masked stop has
+    probability zero."""
+    features = encoder(obs)
+    return features, F.log_softmax((actor.logits(features) + actor.pick_bias) / temperature, dim=-1)
+
+
+class RolloutWorker:
+    """Some of the run's env slots with copies of the student, its anchor and the critic; steps them in one
+    batched forward per step. The episodes in flight carry over from one iteration to the next; the seeds
+    of new ones and the sampling come from (seed, worker, iteration), so a resumed run needs no RNG state."""
+
+    def __init__(self, config: PpoConfig, slots: list[str], worker: int) -> None:
+        from sim.env import CrowdNavEnv
+
+        self.config, self.worker = config, worker
+        _algo, self.agent = load_agent(config.init_from)
+        _algo, anchor = load_agent(config.init_from)
+        self.anchor_encoder, self.anchor_actor = anchor.encoder.eval(), anchor.actor.eval()
+        self.critic = Critic(self.agent.encoder.out_features)
+        self.commands = self.agent.scaler.to_raw(self.agent.actor.commands).numpy()
+        self.envs = [CrowdNavEnv(scenario=name, reward=_reward_config(config.reward)) for name in slots]
+        self.obs: list[dict[str, np.ndarray]] | None = None
+        self.elapsed = np.zeros(len(self.envs))
+
+    def collect(self, weights: dict[str, Any], iteration: int) -> dict[str, Any]:
+        """One iteration's rollout with the given student and critic weights: (T, n) arrays, the stacked
+        observations, the last states' values and the finished episodes' outcomes."""
+        self.agent.encoder.load_state_dict(weights["encoder"])
+        self.agent.actor.load_state_dict(weights["actor"])
+        self.critic.load_state_dict(weights["critic"])
+        cfg = self.config
+        rng = np.random.default_rng((cfg.seed, self.worker, iteration))
+        sampler = torch.Generator().manual_seed(int(rng.integers(1 << 62)))
+        if self.obs is None:  # a fresh run, or a resumed one: new episodes
+            self.obs = [env.reset(seed=int(rng.integers(1 << 31)))[0] for env in self.envs]
+        steps, n, grid = cfg.rollout_steps, len(self.envs), len(self.commands)
+        out: dict[str, Any] = {"obs": [], "state": np.zeros((steps, n, CRITIC_STATE), np.float32),
+                               "action": np.zeros((steps, n), np.int64), "logp": np.zeros((steps, n), np.float32),
+                               "anchor_logp": np.zeros((steps, n, grid), np.float32),
+                               "value": np.zeros((steps, n), np.float32), "reward": np.zeros((steps, n), np.float32),
+                               "done": np.zeros((steps, n), np.float32), "outcomes": []}
+        for t in range(steps):
+            batch = _stack(self.obs)
+            state = np.stack([critic_state(env, e) for env, e in zip(self.envs, self.elapsed, strict=True)])
+            tensors = obs_to_tensors(batch)
+            with torch.inference_mode():
+                features, logp = log_probs(self.agent.encoder, self.agent.actor, tensors, cfg.temperature)
+                _f, anchor_logp = log_probs(self.anchor_encoder, self.anchor_actor, tensors, cfg.temperature)
+                value = self.critic(features, torch.as_tensor(state))
+                action = torch.multinomial(logp.exp(), 1, generator=sampler).squeeze(-1)
+            out["obs"].append(batch)
+            out["state"][t], out["value"][t], out["action"][t] = state, value.numpy(), action.numpy()
+            out["logp"][t] = logp.gather(-1, action[:, None]).squeeze(-1).numpy()
+            out["anchor_logp"][t] = anchor_logp.numpy()
+            for i, env in enumerate(self.envs):
+                obs, reward, terminated, truncated, info = env.step(self.commands[int(action[i])])
+                self.elapsed[i] = info["elapsed_s"]
+                out["reward"][t, i] = reward * cfg.reward_scale
+                if terminated or truncated:
+                    out["done"][t, i] = 1.0
+                    out["outcomes"].append((env.scenario.name, info["outcome"]))
+                    obs, _info = env.reset(seed=int(rng.integers(1 << 31)))
+                    self.elapsed[i] = 0.0
+                self.obs[i] = obs
+        state = np.stack([critic_state(env, e) for env, e in zip(self.envs, self.elapsed, strict=True)])
+        with torch.inference_mode():
+            features = self.agent.encoder(obs_to_tensors(_stack(self.obs)))
+            out["last_value"] = self.critic(features, torch.as_tensor(state)).numpy()
+        out["obs"] = {key: np.stack([b[key] for b in out["obs"]]) for key in out["obs"][0]}  # (T, n, ...)
+        return out
+
+
+def _worker_loop(config: PpoConfig, slots: list[str], worker: int, conn) -> None:
+    """A spawned process's side of `RolloutWorker`: collect on request until told to stop."""
+    torch.set_num_threads(1)
+    rollout = RolloutWorker(config, slots, worker)
+    while True:
+        message = conn.recv()
+        if message is None:
+            return
+        conn.send(rollout.collect(*message))
+
+
+class _RemoteWorker:
+    def __init__(self, config: PpoConfig, slots: list[str], worker: int) -> None:
+        import multiprocessing as mp
+
+        context = mp.get_context("spawn")
+        self.conn, child = context.Pipe()
+        self.process = context.Process(target=_worker_loop, args=(config, slots, worker, child), daemon=True)
+        self.process.start()
+
+    def send(self, weights: dict[str, Any], iteration: int) -> None:
+        self.conn.send((weights, iteration))
+
+    def receive(self) -> dict[str, Any]:
+        return self.conn.recv()
+
+    def close(self) -> None:
+        with contextlib.suppress(BrokenPipeError, OSError):
+            self.conn.send(None)
+        self.process.join(timeout=10)
+        if self.process.is_alive():
+            self.process.terminate()
+
+
 class PpoFinetuner:
     """Rollouts over `slots`, PPO updates, a judge every `eval_every` iterations; resumable from its folder."""
 
     def __init__(self, config: PpoConfig, run_dir: Path, resume: bool = False) -> None:
-        from sim.env import CrowdNavEnv
-
         self.config = config
         self.run_dir = Path(run_dir)
         saved = self._read_checkpoint() if resume else None
@@ -166,17 +282,10 @@ class PpoFinetuner:
         if algo != "san-td3" or self.agent.actor.grid == (0, 0):
             raise ValueError(f"init_from {config.init_from}: PPO fine-tunes a grid student (sanav distill "
                              "--grid-actions), whose scores are a policy over the teacher's commands")
-        _algo, anchor = load_agent(config.init_from)
-        self.anchor_encoder, self.anchor_actor = anchor.encoder.eval(), anchor.actor.eval()
-        for p in [*self.anchor_encoder.parameters(), *self.anchor_actor.parameters()]:
-            p.requires_grad_(False)
         self.critic = Critic(self.agent.encoder.out_features)
         self.policy_params = [*self.agent.encoder.parameters(), *self.agent.actor.parameters()]
         self.policy_optimizer = torch.optim.Adam(self.policy_params, lr=config.lr, eps=1e-5)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, eps=1e-5)
-        reward = (RewardConfig() if config.reward == "paper" else
-                  RewardConfig(view_visible=0.0, view_lost=0.0, centre_gain=0.0, obstacle_gain=0.0, risk_gain=0.0))
-        self.envs = [CrowdNavEnv(scenario=name, reward=reward) for name in config.slots]
         self.iteration = 0
         self.clock_s = 0.0
         self.best = -1.0
@@ -187,9 +296,20 @@ class PpoFinetuner:
             self.rng.bit_generator.state = saved["rng"]["numpy"]
             torch.set_rng_state(saved["rng"]["torch"])
             self.iteration, self.clock_s, self.best = saved["iteration"], saved["wall_clock_s"], saved["best"]
-        # Episodes in flight are not saved: a resumed run starts fresh ones.
-        self.obs = [env.reset(seed=self._episode_seed())[0] for env in self.envs]
-        self.elapsed = np.zeros(len(self.envs))
+        # Slot i goes to worker i mod workers; episodes in flight are not saved (a resumed run starts new ones).
+        shares = [list(config.slots[w::config.workers]) for w in range(config.workers)]
+        self.workers: list[Any] = ([RolloutWorker(config, shares[0], 0)] if config.workers == 1 else
+                                   [_RemoteWorker(config, share, w) for w, share in enumerate(shares)])
+
+    @property
+    def envs(self) -> list[Any]:
+        """The in-process worker's envs (one worker only)."""
+        return self.workers[0].envs
+
+    def close(self) -> None:
+        for worker in self.workers:
+            if isinstance(worker, _RemoteWorker):
+                worker.close()
 
     # -- persistence ---------------------------------------------------------------------------------------
     def _read_checkpoint(self) -> dict[str, Any]:
@@ -198,7 +318,8 @@ class PpoFinetuner:
             raise ValueError(f"resume: no {CHECKPOINT_FILE} in {self.run_dir}")
         saved = torch.load(path, map_location="cpu", weights_only=False)["ppo"]
         mine = {k: v for k, v in asdict(self.config).items() if k not in RESUMABLE_FIELDS}
-        theirs = {k: saved["config"].get(k) for k in mine}
+        defaults = asdict(PpoConfig())
+        theirs = {k: saved["config"].get(k, defaults[k]) for k in mine}  # a field added since: its default
         diff = describe_mismatch(json.loads(json.dumps(theirs)), json.loads(json.dumps(mine)))
         if diff:
             raise ValueError(f"resume: {path} was trained with other settings: " + "; ".join(diff))
@@ -214,55 +335,23 @@ class PpoFinetuner:
             "wall_clock_s": wall_clock_s, "best": self.best,
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()}}})
 
-    def _episode_seed(self) -> int:
-        return int(self.rng.integers(1 << 31))
-
-    # -- the policy ----------------------------------------------------------------------------------------
-    def _log_probs(self, encoder, actor, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(features, log-probabilities of the 78 commands), the masked stop at zero probability."""
-        features = encoder(obs)
-        logits = (actor.logits(features) + actor.pick_bias) / self.config.temperature
-        return features, F.log_softmax(logits, dim=-1)
-
     # -- rollouts ------------------------------------------------------------------------------------------
     def collect(self) -> tuple[dict[str, Any], Counter]:
+        """Every worker's rollout, joined along the env axis in slot order of the workers, with GAE."""
         cfg = self.config
-        steps, n = cfg.rollout_steps, len(self.envs)
-        buffer: dict[str, Any] = {"obs": [], "state": np.zeros((steps, n, CRITIC_STATE), np.float32),
-                                  "action": np.zeros((steps, n), np.int64), "logp": np.zeros((steps, n), np.float32),
-                                  "anchor_logp": np.zeros((steps, n, len(self.agent.actor.commands)), np.float32),
-                                  "value": np.zeros((steps, n), np.float32),
-                                  "reward": np.zeros((steps, n), np.float32), "done": np.zeros((steps, n), np.float32)}
-        outcomes: Counter = Counter()
-        commands = self.agent.scaler.to_raw(self.agent.actor.commands).numpy()
-        for t in range(steps):
-            batch = _stack(self.obs)
-            state = np.stack([critic_state(env, e) for env, e in zip(self.envs, self.elapsed, strict=True)])
-            tensors = obs_to_tensors(batch)
-            with torch.inference_mode():
-                features, logp = self._log_probs(self.agent.encoder, self.agent.actor, tensors)
-                _f, anchor_logp = self._log_probs(self.anchor_encoder, self.anchor_actor, tensors)
-                value = self.critic(features, torch.as_tensor(state))
-                action = torch.multinomial(logp.exp(), 1, generator=None).squeeze(-1)
-            buffer["obs"].append(batch)
-            buffer["state"][t], buffer["value"][t] = state, value.numpy()
-            buffer["action"][t] = action.numpy()
-            buffer["logp"][t] = logp.gather(-1, action[:, None]).squeeze(-1).numpy()
-            buffer["anchor_logp"][t] = anchor_logp.numpy()
-            for i, env in enumerate(self.envs):
-                obs, reward, terminated, truncated, info = env.step(commands[int(action[i])])
-                self.elapsed[i] = info["elapsed_s"]
-                buffer["reward"][t, i] = reward * cfg.reward_scale
-                if terminated or truncated:
-                    buffer["done"][t, i] = 1.0
-                    outcomes[(env.scenario.name, info["outcome"])] += 1
-                    obs, _info = env.reset(seed=self._episode_seed())
-                    self.elapsed[i] = 0.0
-                self.obs[i] = obs
-        state = np.stack([critic_state(env, e) for env, e in zip(self.envs, self.elapsed, strict=True)])
-        with torch.inference_mode():
-            features = self.agent.encoder(obs_to_tensors(_stack(self.obs)))
-            last_value = self.critic(features, torch.as_tensor(state)).numpy()
+        weights = {"encoder": self.agent.encoder.state_dict(), "actor": self.agent.actor.state_dict(),
+                   "critic": self.critic.state_dict()}
+        if isinstance(self.workers[0], RolloutWorker):
+            parts = [self.workers[0].collect(weights, self.iteration)]
+        else:
+            for worker in self.workers:
+                worker.send(weights, self.iteration)
+            parts = [worker.receive() for worker in self.workers]
+        buffer: dict[str, Any] = {key: np.concatenate([p[key] for p in parts], axis=1)
+                                  for key in ("state", "action", "logp", "anchor_logp", "value", "reward", "done")}
+        buffer["obs"] = {key: np.concatenate([p["obs"][key] for p in parts], axis=1) for key in parts[0]["obs"]}
+        last_value = np.concatenate([p["last_value"] for p in parts])
+        outcomes: Counter = Counter(o for p in parts for o in p["outcomes"])
         buffer["advantage"] = gae(buffer["reward"], buffer["value"], buffer["done"], last_value,
                                   cfg.gamma, cfg.gae_lambda)
         buffer["return"] = buffer["advantage"] + buffer["value"]
@@ -271,7 +360,7 @@ class PpoFinetuner:
     # -- updates -------------------------------------------------------------------------------------------
     def update(self, buffer: dict[str, Any], train_policy: bool) -> dict[str, float]:
         cfg = self.config
-        obs = {key: np.concatenate([b[key] for b in buffer["obs"]]) for key in buffer["obs"][0]}
+        obs = {key: value.reshape(-1, *value.shape[2:]) for key, value in buffer["obs"].items()}
         flat = {k: torch.as_tensor(buffer[k].reshape(-1, *buffer[k].shape[2:]))
                 for k in ("state", "action", "logp", "anchor_logp", "advantage", "return")}
         total = len(flat["action"])
@@ -282,7 +371,7 @@ class PpoFinetuner:
             for start in range(0, total, cfg.minibatch):
                 index = order[start:start + cfg.minibatch]
                 tensors = obs_to_tensors({key: value[index] for key, value in obs.items()})
-                features, logp_all = self._log_probs(self.agent.encoder, self.agent.actor, tensors)
+                features, logp_all = log_probs(self.agent.encoder, self.agent.actor, tensors, cfg.temperature)
                 value = self.critic(features.detach(), flat["state"][index])
                 value_loss = F.mse_loss(value, flat["return"][index])
                 self.critic_optimizer.zero_grad(set_to_none=True)
@@ -370,6 +459,8 @@ class PpoFinetuner:
                 bar.set_postfix({"success": f"{row['success']:.2f}", "kl": f"{stats['kl_anchor']:.3f}"})
         except KeyboardInterrupt:
             stopped_by = "interrupted"
+        finally:
+            self.close()
         bar.close()
         summary = {"iterations_done": self.iteration, "best_eval_success": self.best, "stopped_by": stopped_by,
                    "wall_clock_s": self.clock_s + time.monotonic() - start}

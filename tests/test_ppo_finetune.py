@@ -138,3 +138,20 @@ def test_the_progress_reward_keeps_only_the_step_progress_and_terminal_terms(tmp
         assert reward == pytest.approx(terms["step"] + terms["distance"] + terms["terminal"])
     with pytest.raises(ValueError, match="reward"):
         _tiny(reward="dense")
+
+
+def test_two_worker_processes_step_every_slot_and_join_in_worker_order(tmp_path) -> None:
+    config = _tiny(slots=("dynamic8", "static4", "dynamic4"), workers=2, critic_warmup_iterations=0, iterations=1)
+    tuner = PpoFinetuner(config, tmp_path / "run")
+    try:
+        buffer, _outcomes = tuner.collect()
+    finally:
+        tuner.close()
+    assert buffer["action"].shape == (6, 3) and buffer["obs"]["depth"].shape[:2] == (6, 3)
+    assert np.all(np.isfinite(buffer["advantage"]))
+    # Worker 0 steps slots 0 and 2 (dynamic8, dynamic4), worker 1 slot 1 (static4): the critic's state says
+    # how many obstacles each column's env has.
+    present = buffer["state"][0, :, 8:].reshape(3, -1, 5)[:, :, 4].sum(axis=1)
+    np.testing.assert_array_equal(present, [8, 4, 4])
+    with pytest.raises(ValueError, match="workers"):
+        _tiny(workers=3, slots=("static4", "dynamic4"))
