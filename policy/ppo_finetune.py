@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import json
 import math
 import sys
@@ -112,7 +113,8 @@ def critic_state(env, elapsed_s: float) -> np.ndarray:
     target = rotation @ (state["target_xy"] - (x, y))
     out = np.zeros(CRITIC_STATE, np.float32)
     distance = float(np.hypot(*target))
-    out[:8] = (target[0] / 5, target[1] / 5, distance / 5, *state["robot_twist"][:2], elapsed_s / 30,
+    twist = state["robot_twist"]  # (v, lateral v, w)
+    out[:8] = (target[0] / 5, target[1] / 5, distance / 5, twist[0], twist[2], elapsed_s / 30,
                float(state["target_found"]), 1.0)
     obstacles = state["obstacle_xy"]
     if len(obstacles):
@@ -167,6 +169,13 @@ def log_probs(encoder, actor, obs: dict[str, torch.Tensor], temperature: float) 
     return features, F.log_softmax((actor.logits(features) + actor.pick_bias) / temperature, dim=-1)
 
 
+def kl_from_anchor(anchor_logp: torch.Tensor, logp: torch.Tensor) -> torch.Tensor:
+    """KL(anchor || student) per sample over the commands the anchor may pick (the masked stop, at
+    log-probability about -2e9 in both, is left out rather than risk inf - inf)."""
+    possible = torch.isfinite(anchor_logp) & (anchor_logp > -1e6)
+    return torch.where(possible, anchor_logp.exp() * (anchor_logp - logp), 0.0).sum(-1)
+
+
 class RolloutWorker:
     """Some of the run's env slots with copies of the student, its anchor and the critic; steps them in one
     batched forward per step. The episodes in flight carry over from one iteration to the next; the seeds
@@ -219,6 +228,8 @@ class RolloutWorker:
                 obs, reward, terminated, truncated, info = env.step(self.commands[int(action[i])])
                 self.elapsed[i] = info["elapsed_s"]
                 out["reward"][t, i] = reward * cfg.reward_scale
+                # The 30 s timeout ends an episode as the task does (with its own reward), not bootstrapped
+                # through: the critic reads the time elapsed, so it knows how near the end a state is.
                 if terminated or truncated:
                     out["done"][t, i] = 1.0
                     out["outcomes"].append((env.scenario.name, info["outcome"]))
@@ -252,6 +263,7 @@ class _RemoteWorker:
         self.conn, child = context.Pipe()
         self.process = context.Process(target=_worker_loop, args=(config, slots, worker, child), daemon=True)
         self.process.start()
+        child.close()  # the parent's copy: a worker that dies then reads as EOFError, not a hang
 
     def send(self, weights: dict[str, Any], iteration: int) -> None:
         self.conn.send((weights, iteration))
@@ -259,12 +271,15 @@ class _RemoteWorker:
     def receive(self) -> dict[str, Any]:
         return self.conn.recv()
 
-    def close(self) -> None:
+    def stop(self) -> None:
         with contextlib.suppress(BrokenPipeError, OSError):
             self.conn.send(None)
-        self.process.join(timeout=10)
-        if self.process.is_alive():
+
+    def join(self, deadline: float) -> None:
+        self.process.join(timeout=max(deadline - time.monotonic(), 0.0))
+        if self.process.is_alive():  # mid-collect after an interrupt: its result is not wanted
             self.process.terminate()
+            self.process.join(timeout=1.0)
 
 
 class PpoFinetuner:
@@ -273,6 +288,7 @@ class PpoFinetuner:
     def __init__(self, config: PpoConfig, run_dir: Path, resume: bool = False) -> None:
         self.config = config
         self.run_dir = Path(run_dir)
+        self.anchor_sha256 = hashlib.sha256(Path(config.init_from).read_bytes()).hexdigest()
         saved = self._read_checkpoint() if resume else None
         self.run_dir.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(config.num_threads)
@@ -307,9 +323,13 @@ class PpoFinetuner:
         return self.workers[0].envs
 
     def close(self) -> None:
-        for worker in self.workers:
-            if isinstance(worker, _RemoteWorker):
-                worker.close()
+        """Stop the worker processes: every one is told first, then all get one shared 3 s to exit."""
+        remote = [worker for worker in self.workers if isinstance(worker, _RemoteWorker)]
+        for worker in remote:
+            worker.stop()
+        deadline = time.monotonic() + 3.0
+        for worker in remote:
+            worker.join(deadline)
 
     # -- persistence ---------------------------------------------------------------------------------------
     def _read_checkpoint(self) -> dict[str, Any]:
@@ -323,21 +343,25 @@ class PpoFinetuner:
         diff = describe_mismatch(json.loads(json.dumps(theirs)), json.loads(json.dumps(mine)))
         if diff:
             raise ValueError(f"resume: {path} was trained with other settings: " + "; ".join(diff))
+        if saved.get("init_from_sha256", self.anchor_sha256) != self.anchor_sha256:
+            raise ValueError(f"resume: {self.config.init_from} is not the file the run started from (its KL "
+                             "anchor): it changed since")
         return saved
 
-    def _save(self, wall_clock_s: float) -> None:
-        extra = {"recipe": "ppo-finetune", "iteration": self.iteration, "init_from": self.config.init_from}
+    def _save(self, wall_clock_s: float, iteration: int, best: float) -> None:
+        extra = {"recipe": "ppo-finetune", "iteration": iteration, "init_from": self.config.init_from}
         save_policy(self.run_dir / "policy.pt", "san-td3", self.agent, extra)
         save_policy(self.run_dir / CHECKPOINT_FILE, "san-td3", self.agent, extra, sections={"ppo": {
             "config": asdict(self.config), "critic": self.critic.state_dict(),
             "policy_optimizer": self.policy_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(), "iteration": self.iteration,
-            "wall_clock_s": wall_clock_s, "best": self.best,
+            "critic_optimizer": self.critic_optimizer.state_dict(), "iteration": iteration,
+            "wall_clock_s": wall_clock_s, "best": best, "init_from_sha256": self.anchor_sha256,
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()}}})
 
     # -- rollouts ------------------------------------------------------------------------------------------
     def collect(self) -> tuple[dict[str, Any], Counter]:
-        """Every worker's rollout, joined along the env axis in slot order of the workers, with GAE."""
+        """Every worker's rollout, joined along the env axis worker by worker (worker 0's slots first), with
+        GAE."""
         cfg = self.config
         weights = {"encoder": self.agent.encoder.state_dict(), "actor": self.agent.actor.state_dict(),
                    "critic": self.critic.state_dict()}
@@ -370,6 +394,8 @@ class PpoFinetuner:
             order = self.rng.permutation(total)
             for start in range(0, total, cfg.minibatch):
                 index = order[start:start + cfg.minibatch]
+                if len(index) < 2:  # one sample has no advantage spread to normalise by
+                    continue
                 tensors = obs_to_tensors({key: value[index] for key, value in obs.items()})
                 features, logp_all = log_probs(self.agent.encoder, self.agent.actor, tensors, cfg.temperature)
                 value = self.critic(features.detach(), flat["state"][index])
@@ -389,8 +415,7 @@ class PpoFinetuner:
                 surrogate = torch.max(-advantage * ratio, -advantage * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
                 probs = logp_all.exp()
                 anchor = flat["anchor_logp"][index]
-                finite = torch.isfinite(anchor) & (anchor > -1e6)
-                kl_anchor = torch.where(finite, anchor.exp() * (anchor - logp_all), 0.0).sum(-1).mean()
+                kl_anchor = kl_from_anchor(anchor, logp_all).mean()
                 entropy = -torch.where(probs > 0, probs * logp_all, 0.0).sum(-1).mean()
                 loss = surrogate + cfg.kl_weight * kl_anchor - cfg.entropy_weight * entropy
                 self.policy_optimizer.zero_grad(set_to_none=True)
@@ -435,16 +460,15 @@ class PpoFinetuner:
                 buffer, outcomes = self.collect()
                 t1 = time.monotonic()
                 stats = self.update(buffer, train_policy=self.iteration >= cfg.critic_warmup_iterations)
-                self.iteration += 1
+                done = self.iteration + 1
                 judged = math.nan
-                if cfg.eval_every and self.iteration % cfg.eval_every == 0:
+                if cfg.eval_every and done % cfg.eval_every == 0:
                     judged = self.evaluate()
-                    save_policy(self.run_dir / f"iter{self.iteration}_policy.pt", "san-td3", self.agent,
-                                {"recipe": "ppo-finetune", "iteration": self.iteration, "eval_success": judged})
-                    self.best = max(self.best, judged)
+                    save_policy(self.run_dir / f"iter{done}_policy.pt", "san-td3", self.agent,
+                                {"recipe": "ppo-finetune", "iteration": done, "eval_success": judged})
                 wall_clock_s = self.clock_s + time.monotonic() - start
                 episodes = sum(outcomes.values())
-                row = {"iteration": self.iteration, "env_steps": self.iteration * cfg.rollout_steps * len(cfg.slots),
+                row = {"iteration": done, "env_steps": done * cfg.rollout_steps * len(cfg.slots),
                        "episodes": episodes,
                        "success": sum(v for (_s, o), v in outcomes.items() if o == "success") / max(episodes, 1),
                        "outcomes": json.dumps({f"{s}:{o}": v for (s, o), v in sorted(outcomes.items())}),
@@ -452,9 +476,13 @@ class PpoFinetuner:
                        **{k: round(v, 5) for k, v in stats.items()},
                        f"eval_success_{cfg.eval_scenario}": judged, "collect_s": round(t1 - t0, 1),
                        "update_s": round(time.monotonic() - t1, 1), "wall_clock_s": round(wall_clock_s, 1)}
+                # The checkpoint first, then the iteration counts as done and is logged: a stop in between
+                # repeats at most this iteration's row, never loses a saved one.
+                best = max(self.best, judged) if not math.isnan(judged) else self.best
+                self._save(wall_clock_s, done, best)
+                self.iteration, self.best = done, best
                 _append_row(log_path, row)
                 print(json.dumps(row), file=sys.stderr, flush=True)
-                self._save(wall_clock_s)
                 bar.update(1)
                 bar.set_postfix({"success": f"{row['success']:.2f}", "kl": f"{stats['kl_anchor']:.3f}"})
         except KeyboardInterrupt:
@@ -462,8 +490,9 @@ class PpoFinetuner:
         finally:
             self.close()
         bar.close()
+        self.clock_s += time.monotonic() - start
         summary = {"iterations_done": self.iteration, "best_eval_success": self.best, "stopped_by": stopped_by,
-                   "wall_clock_s": self.clock_s + time.monotonic() - start}
+                   "wall_clock_s": self.clock_s}
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
 

@@ -490,7 +490,7 @@ def plot_runs(runs: list[tuple[str, Path] | tuple[str, Path, float]], out: Path)
             key = next(k for k in ppo[0] if k.startswith("eval_success_"))
             ax1.plot([offset_min + float(r["wall_clock_s"]) / 60 for r in judged], [float(r[key]) for r in judged],
                      "^-", ms=3, label=f"{label} ({key.removeprefix('eval_success_')})")
-            if ax2 is not None:
+            if ax2 is not None and "env_steps" in ppo[0]:
                 steps = np.array([int(r["env_steps"]) for r in ppo])
                 wins = np.array([float(r["success"]) * int(r["episodes"]) for r in ppo])
                 episodes = np.array([int(r["episodes"]) for r in ppo], float)

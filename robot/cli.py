@@ -456,7 +456,7 @@ def finetune(
     num_threads: Annotated[int, typer.Option(help="torch threads of the updates.")] = 2,
     workers: Annotated[int, typer.Option(help="Processes that step the env slots (1: this one).")] = 2,
     eval_every: Annotated[int, typer.Option(help="Judge (and keep iterN_policy.pt) every N iterations; 0: never.")] = 10,
-    resume: Annotated[bool, typer.Option(help="Continue the run in --run-dir (same settings; --iterations, --hours, --num-threads, --eval-every may change).")] = False,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --run-dir (same settings; --iterations, --hours, --num-threads, --workers, --eval-every may change).")] = False,
 ) -> None:
     """Fine-tune a distilled grid student with PPO on the task's reward, an asymmetric critic and a KL pull."""
     from policy.ppo_finetune import DEFAULT_SLOTS, PpoConfig, PpoFinetuner
@@ -464,10 +464,10 @@ def finetune(
     if not init_from.is_file():
         _fail(f"finetune: --init-from {init_from}: no such file")
     try:
-        cfg = PpoConfig(init_from=str(init_from), iterations=iterations, hours=hours, seed=seed,
-                        slots=tuple(s.strip() for s in slots.split(",")) if slots else DEFAULT_SLOTS,
+        chosen = tuple(s.strip() for s in slots.split(",")) if slots else DEFAULT_SLOTS
+        cfg = PpoConfig(init_from=str(init_from), iterations=iterations, hours=hours, seed=seed, slots=chosen,
                         rollout_steps=rollout_steps, lr=lr, kl_weight=kl_weight, temperature=temperature, reward=reward,
-                        num_threads=num_threads, workers=workers, eval_every=eval_every)
+                        num_threads=num_threads, workers=min(workers, len(chosen)), eval_every=eval_every)
         for name in set(cfg.slots):
             _scenario_or_exit(name)
         finetuner = PpoFinetuner(cfg, run_dir, resume=resume)

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from policy.checkpoint import SHIPPED_POLICY, load_agent, save_policy
-from policy.ppo_finetune import CRITIC_STATE, PpoConfig, PpoFinetuner, critic_state, gae
+from policy.ppo_finetune import CRITIC_STATE, PpoConfig, PpoFinetuner, critic_state, gae, kl_from_anchor
 from policy.trainer import TrainConfig, make_agent
 from sim.env import CrowdNavEnv
 
@@ -39,6 +39,18 @@ def test_gae_matches_a_hand_computed_two_step_episode_and_stops_at_its_end() -> 
     np.testing.assert_allclose(advantages[:, 0], [delta0 + 0.9 * 0.8 * delta1, delta1, delta2], rtol=1e-6)
 
 
+def test_the_kl_pull_is_kl_from_the_anchor_and_leaves_the_masked_stop_out() -> None:
+    masked = -2e9  # the stop's log-probability under pick_bias / temperature, in both policies
+    anchor = torch.log(torch.tensor([[0.5, 0.5, 1e-45]])).clamp(min=masked)
+    anchor[0, 2] = masked
+    student = torch.log(torch.tensor([[0.9, 0.1, 1e-45]]))
+    student[0, 2] = masked - 7.0
+    expected = 0.5 * math.log(0.5 / 0.9) + 0.5 * math.log(0.5 / 0.1)  # KL(anchor || student), not the reverse
+    assert kl_from_anchor(anchor, student).item() == pytest.approx(expected, rel=1e-5)
+    assert kl_from_anchor(student, anchor).item() != pytest.approx(expected, rel=1e-2)
+    assert kl_from_anchor(anchor, anchor).item() == 0.0
+
+
 def test_the_critic_state_is_the_true_target_and_nearest_obstacles_in_the_robot_frame() -> None:
     env = CrowdNavEnv(scenario="dynamic8")
     _obs, info = env.reset(seed=3)
@@ -57,6 +69,10 @@ def test_the_critic_state_is_the_true_target_and_nearest_obstacles_in_the_robot_
     assert np.all(np.diff(ranges) >= 0)  # nearest first
     true_ranges = np.sort(np.hypot(*(env.world.obstacle_xy - (x, y)).T))
     np.testing.assert_allclose(ranges, true_ranges, atol=1e-4)
+    env.step(np.array([0.3, 1.0], np.float32))
+    turning = critic_state(env, elapsed_s=0.1)
+    v, _lateral, w = env.world.robot_twist
+    assert turning[3] == pytest.approx(v) and turning[4] == pytest.approx(w) and abs(w) > 0.05  # v and the yaw rate
 
 
 def test_warmup_fits_only_the_critic_then_the_student_moves_and_every_iteration_is_logged(tmp_path) -> None:
@@ -68,7 +84,7 @@ def test_warmup_fits_only_the_critic_then_the_student_moves_and_every_iteration_
     assert all(torch.equal(a, b) for a, b in zip(actor_before, _weights(tuner.agent.actor), strict=True))
     assert not all(torch.equal(a, b) for a, b in zip(critic_before, _weights(tuner.critic), strict=True))
 
-    tuner.config = dataclasses.replace(tuner.config, iterations=2)
+    tuner = PpoFinetuner(_tiny(iterations=2), tmp_path / "run", resume=True)
     tuner.run()
     assert not all(torch.equal(a, b) for a, b in zip(actor_before, _weights(tuner.agent.actor), strict=True))
     rows = list(csv.DictReader((tmp_path / "run" / "ppo_log.csv").open()))
@@ -93,7 +109,7 @@ def test_the_kl_pull_stays_zero_while_the_student_is_its_anchor(tmp_path) -> Non
     assert float(row["approx_kl"]) == pytest.approx(0.0, abs=1e-6)
 
 
-def test_a_resumed_run_goes_on_from_its_iteration_and_refuses_other_settings(tmp_path) -> None:
+def test_a_resumed_run_goes_on_from_its_iteration_and_refuses_other_settings_or_another_anchor(tmp_path) -> None:
     PpoFinetuner(_tiny(iterations=1), tmp_path / "run").run()
     resumed = PpoFinetuner(_tiny(iterations=2), tmp_path / "run", resume=True)
     assert resumed.iteration == 1
@@ -104,6 +120,15 @@ def test_a_resumed_run_goes_on_from_its_iteration_and_refuses_other_settings(tmp
         PpoFinetuner(_tiny(iterations=3, temperature=1.0), tmp_path / "run", resume=True)
     with pytest.raises(ValueError, match="no ppo_checkpoint.pt"):
         PpoFinetuner(_tiny(), tmp_path / "empty", resume=True)
+    anchor = tmp_path / "anchor.pt"
+    anchor.write_bytes(SHIPPED_POLICY.read_bytes())
+    PpoFinetuner(_tiny(init_from=str(anchor), iterations=1), tmp_path / "moved").run()
+    _algo, other = load_agent(anchor)
+    with torch.no_grad():
+        next(other.actor.parameters()).add_(0.01)
+    save_policy(anchor, "san-td3", other)
+    with pytest.raises(ValueError, match="changed since"):
+        PpoFinetuner(_tiny(init_from=str(anchor), iterations=2), tmp_path / "moved", resume=True)
 
 
 def test_a_regression_student_or_a_bad_setting_is_refused_by_name(tmp_path) -> None:
@@ -141,7 +166,7 @@ def test_the_progress_reward_keeps_only_the_step_progress_and_terminal_terms(tmp
 
 
 def test_two_worker_processes_step_every_slot_and_join_in_worker_order(tmp_path) -> None:
-    config = _tiny(slots=("dynamic8", "static4", "dynamic4"), workers=2, critic_warmup_iterations=0, iterations=1)
+    config = _tiny(slots=("dynamic8", "static4", "dynamic12"), workers=2, critic_warmup_iterations=0, iterations=1)
     tuner = PpoFinetuner(config, tmp_path / "run")
     try:
         buffer, _outcomes = tuner.collect()
@@ -149,9 +174,9 @@ def test_two_worker_processes_step_every_slot_and_join_in_worker_order(tmp_path)
         tuner.close()
     assert buffer["action"].shape == (6, 3) and buffer["obs"]["depth"].shape[:2] == (6, 3)
     assert np.all(np.isfinite(buffer["advantage"]))
-    # Worker 0 steps slots 0 and 2 (dynamic8, dynamic4), worker 1 slot 1 (static4): the critic's state says
+    # Worker 0 steps slots 0 and 2 (dynamic8, dynamic12), worker 1 slot 1 (static4): the critic's state says
     # how many obstacles each column's env has.
     present = buffer["state"][0, :, 8:].reshape(3, -1, 5)[:, :, 4].sum(axis=1)
-    np.testing.assert_array_equal(present, [8, 4, 4])
+    np.testing.assert_array_equal(present, [8, 12, 4])
     with pytest.raises(ValueError, match="workers"):
         _tiny(workers=3, slots=("static4", "dynamic4"))
