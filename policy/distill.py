@@ -719,14 +719,10 @@ class Distiller:
         return float(np.mean(losses))
 
     def evaluate(self) -> float:
-        from policy.checkpoint import AgentController
-        from policy.evaluation import run_episode
-        from sim.env import CrowdNavEnv
+        from policy.evaluation import judge_success
 
-        env = self.envs.get(self.config.eval_scenario) or CrowdNavEnv(scenario=self.config.eval_scenario)
-        student = AgentController(self.agent, "student")
-        outcomes = [run_episode(env, student, i, 20_000 + i).outcome for i in range(self.config.eval_episodes)]
-        return float(np.mean([o == "success" for o in outcomes]))
+        return judge_success(self.agent, self.config.eval_scenario, self.config.eval_episodes,
+                             self.envs.get(self.config.eval_scenario))
 
     def run(self) -> dict[str, Any]:
         """Rounds from `next_round` until `rounds` or this session's `hours`; Ctrl-C keeps the last whole round."""

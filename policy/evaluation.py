@@ -150,6 +150,22 @@ def run_episode(env, controller: Controller, index: int, seed: int, record: bool
             return EpisodeResult(index, seed, info["outcome"], info["episode_stats"], trajectory, obstacles, target_xy)
 
 
+JUDGE_SEED = 20_000
+"""The training loops' judge episodes are seeded 20000 + i, apart from `sanav eval --seed 0`'s."""
+
+
+def judge_success(agent, scenario: str, episodes: int, env=None) -> float:
+    """A training loop's judge: the success of an agent's deterministic actions on fixed episodes of `scenario`,
+    the same ones every round (`env`: one of the loop's own, to save building another)."""
+    from policy.checkpoint import AgentController
+    from sim.env import CrowdNavEnv
+
+    env = env or CrowdNavEnv(scenario=scenario)
+    student = AgentController(agent, "student")
+    outcomes = [run_episode(env, student, i, JUDGE_SEED + i).outcome for i in range(episodes)]
+    return float(np.mean([o == "success" for o in outcomes]))
+
+
 @dataclass(frozen=True)
 class EvalJob:
     """One worker's share of an evaluation: which episodes, and how the harness is set up for them."""

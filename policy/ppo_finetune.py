@@ -17,7 +17,6 @@ on a fitted value, and several scenarios stepped side by side so one batched for
 from __future__ import annotations
 
 import contextlib
-import csv
 import hashlib
 import json
 import math
@@ -432,18 +431,15 @@ class PpoFinetuner:
 
     def evaluate(self) -> float:
         """Success of the deployed (best-command) policy on fixed episodes of `eval_scenario`."""
-        from policy.checkpoint import AgentController
-        from policy.evaluation import run_episode
-        from sim.env import CrowdNavEnv
+        from policy.evaluation import judge_success
 
-        env = CrowdNavEnv(scenario=self.config.eval_scenario)
-        student = AgentController(self.agent, "student")
-        outcomes = [run_episode(env, student, i, 20_000 + i).outcome for i in range(self.config.eval_episodes)]
-        return float(np.mean([o == "success" for o in outcomes]))
+        return judge_success(self.agent, self.config.eval_scenario, self.config.eval_episodes)
 
     def run(self) -> dict[str, Any]:
         """Iterations until `iterations` or this session's `hours`; Ctrl-C keeps the last whole iteration."""
         from tqdm import tqdm
+
+        from policy.trainer import append_csv_row
 
         cfg = self.config
         start = time.monotonic()
@@ -481,7 +477,7 @@ class PpoFinetuner:
                 best = max(self.best, judged) if not math.isnan(judged) else self.best
                 self._save(wall_clock_s, done, best)
                 self.iteration, self.best = done, best
-                _append_row(log_path, row)
+                append_csv_row(log_path, row)
                 print(json.dumps(row), file=sys.stderr, flush=True)
                 bar.update(1)
                 bar.set_postfix({"success": f"{row['success']:.2f}", "kl": f"{stats['kl_anchor']:.3f}"})
@@ -495,15 +491,3 @@ class PpoFinetuner:
                    "wall_clock_s": self.clock_s}
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
-
-
-def _append_row(path: Path, row: dict[str, Any]) -> None:
-    new = not path.is_file()
-    with path.open("a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-
-
-__all__ = ["PpoConfig", "PpoFinetuner", "Critic", "critic_state", "gae"]
