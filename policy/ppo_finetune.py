@@ -239,7 +239,7 @@ class RolloutWorker:
         with torch.inference_mode():
             features = self.agent.encoder(obs_to_tensors(_stack(self.obs)))
             out["last_value"] = self.critic(features, torch.as_tensor(state)).numpy()
-        out["obs"] = {key: np.stack([b[key] for b in out["obs"]]) for key in out["obs"][0]}  # (T, n, ...)
+        out["obs"] = _stack(out["obs"])  # (T, n, ...)
         return out
 
 
@@ -473,7 +473,7 @@ class PpoFinetuner:
                        f"eval_success_{cfg.eval_scenario}": judged, "collect_s": round(t1 - t0, 1),
                        "update_s": round(time.monotonic() - t1, 1), "wall_clock_s": round(wall_clock_s, 1)}
                 # The checkpoint first, then the iteration counts as done and is logged: a stop in between
-                # repeats at most this iteration's row, never loses a saved one.
+                # loses at most this iteration's log row, and a resumed run never logs one twice.
                 best = max(self.best, judged) if not math.isnan(judged) else self.best
                 self._save(wall_clock_s, done, best)
                 self.iteration, self.best = done, best

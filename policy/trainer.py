@@ -486,8 +486,8 @@ def plot_runs(runs: list[tuple[str, Path] | tuple[str, Path, float]], out: Path)
                      label=f"{label} ({key.removeprefix('eval_success_')})")
         ppo = _read_csv(run_dir / "ppo_log.csv")
         if ppo:  # a PPO fine-tune (policy/ppo_finetune.py): its judge, and its sampled training episodes' success
-            judged = [r for r in ppo if r[next(k for k in r if k.startswith("eval_success_"))] not in ("", "nan")]
             key = next(k for k in ppo[0] if k.startswith("eval_success_"))
+            judged = [r for r in ppo if r[key] not in ("", "nan")]
             ax1.plot([offset_min + float(r["wall_clock_s"]) / 60 for r in judged], [float(r[key]) for r in judged],
                      "^-", ms=3, label=f"{label} ({key.removeprefix('eval_success_')})")
             if ax2 is not None and "env_steps" in ppo[0]:

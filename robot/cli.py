@@ -479,7 +479,7 @@ def finetune(
 
 @app.command("plot-runs")
 def plot_runs_cmd(
-    runs: Annotated[list[str], typer.Argument(help="LABEL=RUN_DIR[@MINUTES] (train or distill run folders; @ shifts the clock).")],
+    runs: Annotated[list[str], typer.Argument(help="LABEL=RUN_DIR[@MINUTES] (train, distill or finetune run folders; @ shifts the clock).")],
     out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("out/runs.png"),
 ) -> None:
     """One figure of several runs: evaluated success against wall-clock, training success against steps."""
