@@ -140,6 +140,11 @@ class DistillConfig:
     now (`EGO_SECTORS` directions). Most collisions are with an obstacle that has just left the 69 degree view,
     and a student with the egocentric map acts the same with the map zeroed: this asks its features to hold
     what is round the robot. The readout is not part of the saved policy."""
+    command_clearance: bool = False
+    """With `grid_actions`: the actor also reads each command's gap to the remembered depth points
+    (`NetworkConfig.command_clearance`, `policy.command_clearance`), the teacher's own gap test on what the
+    robot saw; with `init_from` a student without it is grown into one with it (`grow_command_clearance`).
+    Needs the depth memory."""
     save_dataset: bool = True
     """Write the aggregated dataset to the run folder after every round (`dataset.npz`, about 4.7 KB a sample,
     up to 1.9 GB at the default capacity), so a resumed run continues with every label it had."""
@@ -160,6 +165,11 @@ class DistillConfig:
         if self.grid_soft_temperature and not self.grid_actions:
             raise ValueError("grid_soft_temperature softens a grid actor's cross-entropy target: it needs "
                              "grid_actions (--grid-actions)")
+        if self.command_clearance and not self.grid_actions:
+            raise ValueError("command_clearance scores a grid actor's commands: it needs grid_actions (--grid-actions)")
+        if self.command_clearance and not (self.depth_memory or self.ego_sectors or self.target_memory):
+            raise ValueError("command_clearance reads the remembered depth profiles: it needs the depth memory "
+                             "(--depth-memory or --ego-memory)")
         if not self.surround_weight >= 0.0:
             raise ValueError(f"surround_weight must be >= 0, got {self.surround_weight}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -266,6 +276,26 @@ def grow_depth_memory(agent, ego_sectors: int = 0, target_memory: bool = False, 
     grown.actor.load_state_dict(agent.actor.state_dict())
     grown.actor_target.load_state_dict(agent.actor.state_dict())
     return grown
+
+
+def grow_command_clearance(agent):
+    """A copy of a san-td3 grid `agent` whose actor also reads each command's gaps (`NetworkConfig.
+    command_clearance`), acting exactly as `agent` does: every weight copied, the new head's last layer at
+    zero. Returns (grown agent, names of the actor's new parameters)."""
+    from policy.checkpoint import build_agent
+
+    state = agent.state_dict()
+    config = dict(state["config"])
+    config["network"] = {**config["network"], "command_clearance": True}
+    grown = build_agent("san-td3", config)
+    for source, target in ((agent.encoder, grown.encoder), (agent.encoder, grown.encoder_target)):
+        target.load_state_dict(source.state_dict())
+    new = set(grown.actor.state_dict()) - set(agent.actor.state_dict())
+    for actor in (grown.actor, grown.actor_target):
+        missing, unexpected = actor.load_state_dict(agent.actor.state_dict(), strict=False)
+        if set(missing) != new or unexpected:
+            raise ValueError(f"grow_command_clearance: the actor's weights do not carry over ({missing}, {unexpected})")
+    return grown, {name for name, _ in grown.actor.named_parameters() if name in new}
 
 
 GROWN_AT_ZERO = ("san.embed_profile.weight", "san.ego_out.weight", "san.memory_out.weight")
@@ -522,10 +552,22 @@ class Distiller:
                                     if config.grid_actions else (0, 0), grid_without_stop=config.grid_without_stop)
             if config.target_memory:  # grown on at zero, as the staged runs grew it
                 self.agent = grow_depth_memory(self.agent, config.ego_sectors, target_memory=True)
+        grown_actor: set[str] = set()
+        if saved is not None:
+            grown_actor = {name[len("actor."):] for name in grown if name.startswith("actor.")}
+        elif config.command_clearance and not self.agent.encoder.config.command_clearance:
+            self.agent, new_head = grow_command_clearance(self.agent)
+            if config.init_from:  # a fresh student's head learns at the common rate, with everything else
+                grown_actor = new_head
+                grown |= {f"actor.{name}" for name in grown_actor}
+        elif self.agent.encoder.config.command_clearance and not config.command_clearance:
+            raise ValueError(f"command_clearance: the student of {config.init_from} reads command clearances; "
+                             "continue it with --command-clearance (an actor's head is not removed)")
         self.scaler = ActionScaler()
         # Only a grown student's profile embedding learns faster: one trained with it from the start does not
         # lag behind the rest.
-        fresh = [p for name, p in self.agent.encoder.named_parameters() if name in grown]
+        fresh = ([p for name, p in self.agent.encoder.named_parameters() if name in grown]
+                 + [p for name, p in self.agent.actor.named_parameters() if name in grown_actor])
         rest = [p for p in [*self.agent.encoder.parameters(), *self.agent.actor.parameters()]
                 if not any(p is q for q in fresh)]
         # The auxiliary readout (`surround_weight`): trained with the student, kept in the run's checkpoint only.

@@ -22,11 +22,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from policy.cnn import CnnKind, make_depth_cnn, normalise_depth
+from policy.command_clearance import FEATURES as CLEARANCE_FEATURES
+from policy.command_clearance import clearance_features, command_arcs, gap_table
+from policy.ego_memory import sector_bearings
 from policy.san import SanConfig, SelfAttentionNetwork
 from robot.platform import V_MAX_MPS, V_MIN_MPS, W_MAX_RADPS
 from sim.observation import HISTORY_LEN, TARGET_DEPTH, TARGET_FEATURES, ObservationSpec
 
 ACTION_DIM = 2
+CLEARANCE_CONTEXT = 16
+"""Size of the feature summary each command's clearance term reads."""
+CLEARANCE_HIDDEN = 32
 OBS_KEYS = ("depth", "target", "target_history", "action_history", "history_mask", "depth_history", "target_memory")
 
 
@@ -50,6 +56,9 @@ class NetworkConfig:
     """A grid actor never acts with the standing stop (v = 0, w = 0), though it still scores it: the teacher's
     planner stops where every command that gains ground is rejected, and a student that copies that stop
     exactly sees itself stopped and stops again, for good (most of a grid student's room timeouts)."""
+    command_clearance: bool = False
+    """A grid actor also reads, command by command, how close each command would pass to what the robot
+    remembers seeing (`policy.command_clearance`): the encoder appends those gaps to its features."""
 
     def __post_init__(self) -> None:
         if self.use_san and self.san.history_len != self.history_len:
@@ -58,6 +67,10 @@ class NetworkConfig:
             raise ValueError(f"action_grid {tuple(self.action_grid)}: at least 2 samples of v and of w, or (0, 0)")
         if self.grid_without_stop and tuple(self.action_grid) == (0, 0):
             raise ValueError("grid_without_stop leaves a command out of a grid actor's picks: it needs an action_grid")
+        if self.command_clearance and (tuple(self.action_grid) == (0, 0) or not self.use_san
+                                       or not self.san.depth_bins):
+            raise ValueError("command_clearance scores a grid actor's commands against the remembered depth "
+                             "profiles: it needs an action_grid and a SAN with depth_bins")
 
     @classmethod
     def from_spec(cls, spec: ObservationSpec, **overrides: object) -> NetworkConfig:
@@ -125,6 +138,14 @@ class Encoder(nn.Module):
         self.out_features = (
             self.cnn.out_features + TARGET_FEATURES + (self.san.out_features if self.san else 0)
         )
+        self.clearance_features = 0
+        """The last this many features are the per-command gaps (`NetworkConfig.command_clearance`)."""
+        if config.command_clearance:
+            arcs, times = command_arcs(ActionScaler().to_raw(command_grid(*config.action_grid)))
+            self.register_buffer("clearance_table", gap_table(arcs, times), persistent=False)
+            self.register_buffer("clearance_tan_bearing", sector_bearings(config.san.depth_bins), persistent=False)
+            self.clearance_features = len(arcs) * CLEARANCE_FEATURES
+            self.out_features += self.clearance_features
         target_scale = torch.ones(TARGET_FEATURES)
         target_scale[TARGET_DEPTH] = 1.0 / config.depth_max_m
         self.register_buffer("target_scale", target_scale, persistent=False)
@@ -152,6 +173,12 @@ class Encoder(nn.Module):
             if return_attention:
                 san_out, attention = san_out
             parts.append(san_out)
+        if self.clearance_features:
+            steps = self.config.san.ego_steps
+            valid = (obs["history_mask"] > 0.5).float()
+            with torch.no_grad():  # a fixed computation on the inputs: nothing to learn, nothing to record
+                parts.append(clearance_features(obs["depth_history"].float(), obs["action_history"].float(), valid,
+                                                self.clearance_table, steps, self.clearance_tan_bearing))
         features = torch.cat(parts, dim=-1)
         if return_attention:
             return features, attention
@@ -186,14 +213,33 @@ class Actor(nn.Module):
     that look alike to the student, regression learns their average, straight on into it; a pick among
     commands is one of them."""
 
-    def __init__(self, in_features: int, hidden: int, grid: tuple[int, int] = (0, 0), without_stop: bool = False):
+    def __init__(self, in_features: int, hidden: int, grid: tuple[int, int] = (0, 0), without_stop: bool = False,
+                 clearance_features: int = 0):
         super().__init__()
         self.grid = tuple(grid)
+        self.clearance_features = clearance_features
+        """The features' last block: per-command gaps (`Encoder.clearance_features`), read by `clearance_head`."""
+        base = in_features - clearance_features
         if self.grid == (0, 0):
+            if clearance_features:
+                raise ValueError("clearance_features score a grid's commands: the actor needs a grid")
             self.net = mlp(in_features, hidden, ACTION_DIM)
         else:
             self.register_buffer("commands", command_grid(*self.grid))
-            self.net = mlp(in_features, hidden, len(self.commands))
+            self.command_count = len(self.commands)
+            self.net = mlp(base, hidden, self.command_count)
+            if clearance_features:
+                if clearance_features % len(self.commands):
+                    raise ValueError(f"clearance_features {clearance_features}: not a whole number per command")
+                # Each command's score gains a term from its own gaps, its (v, w) and a summary of the rest
+                # of the features, one small network shared by all 78; its last layer starts at zero, so a
+                # student grown into it acts as before (`policy.distill.grow_command_clearance`).
+                self.clearance_context = nn.Sequential(nn.Linear(base, CLEARANCE_CONTEXT), nn.ReLU())
+                per_command = clearance_features // len(self.commands) + ACTION_DIM + CLEARANCE_CONTEXT
+                self.clearance_head = nn.Sequential(nn.Linear(per_command, CLEARANCE_HIDDEN), nn.ReLU(),
+                                                    nn.Linear(CLEARANCE_HIDDEN, 1))
+                nn.init.zeros_(self.clearance_head[-1].weight)
+                nn.init.zeros_(self.clearance_head[-1].bias)
             # Added to the scores before the pick (`NetworkConfig.grid_without_stop`); not in the state dict,
             # so a grid student saved before it loads as it was.
             pick_bias = torch.zeros(len(self.commands))
@@ -203,12 +249,19 @@ class Actor(nn.Module):
 
     def logits(self, features: torch.Tensor) -> torch.Tensor:
         """A grid actor's score of every command, (B, v_samples * w_samples)."""
-        return self.net(features)
+        if not self.clearance_features:
+            return self.net(features)
+        base = features[:, : features.shape[1] - self.clearance_features]
+        count = self.command_count
+        gaps = features[:, base.shape[1]:].reshape(-1, count, self.clearance_features // count)
+        context = self.clearance_context(base)[:, None, :].expand(-1, count, -1)
+        commands = self.commands[None].expand(gaps.shape[0], -1, -1)
+        return self.net(base) + self.clearance_head(torch.cat((gaps, commands, context), dim=-1)).squeeze(-1)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         if self.grid == (0, 0):
             return torch.tanh(self.net(features))
-        return self.commands[(self.net(features) + self.pick_bias).argmax(dim=-1)]
+        return self.commands[(self.logits(features) + self.pick_bias).argmax(dim=-1)]
 
     def nearest_command(self, normalised: torch.Tensor) -> torch.Tensor:
         """Index of the grid command nearest each normalised action (B, 2): a teacher label's class."""

@@ -120,7 +120,7 @@ class TD3Agent:
             self.encoder = Encoder(config.network).to(self.device)
             features = self.encoder.out_features
             self.actor = Actor(features, config.network.hidden, config.network.action_grid,
-                               config.network.grid_without_stop).to(self.device)
+                               config.network.grid_without_stop, self.encoder.clearance_features).to(self.device)
             self.critic = TwinCritic(features, config.network.hidden).to(self.device)
         self.encoder_target = frozen_copy(self.encoder)
         self.actor_target = frozen_copy(self.actor)

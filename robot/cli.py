@@ -406,6 +406,7 @@ def distill(
     grid_actions: Annotated[bool, typer.Option(help="The student picks among the teacher's 6 x 13 commands (trained by cross-entropy) instead of regressing a command.")] = False,
     grid_without_stop: Annotated[bool, typer.Option(help="With --grid-actions: the student never acts with the standing stop (v = 0, w = 0), which it would copy from the teacher and never leave.")] = False,
     grid_soft_temperature: Annotated[float, typer.Option(help="With --grid-actions, above 0: the cross-entropy target is softmax(-regret / T) over the teacher's grid instead of its one pick (0).")] = 0.0,
+    command_clearance: Annotated[bool, typer.Option(help="With --grid-actions: the actor also reads how close each command would pass to the depth points the robot remembers (the teacher's gap test on its own memory; needs --ego-memory or --depth-memory).")] = False,
     surround_weight: Annotated[float, typer.Option(help="Weight of an auxiliary loss: a readout of the student's features predicts how near the obstacles its teacher plans round are, in 36 directions (0: off; a training aid, not in the saved policy).")] = 0.0,
     capacity: Annotated[int, typer.Option(help="Samples the aggregated dataset keeps (the oldest go first).")] = 400_000,
     save_dataset: Annotated[bool, typer.Option(help="Write dataset.npz to the run folder each round (about 4.7 KB a sample), so --resume keeps every label.")] = True,
@@ -430,7 +431,7 @@ def distill(
                             lr=lr, lr_schedule=lr_schedule, near_weight=near_weight, regret_weight=regret_weight,
                             eval_episodes=eval_episodes, capacity=capacity, save_dataset=save_dataset, mirror_prob=mirror,
                             grid_actions=grid_actions, grid_without_stop=grid_without_stop,
-                            grid_soft_temperature=grid_soft_temperature,
+                            grid_soft_temperature=grid_soft_temperature, command_clearance=command_clearance,
                             surround_weight=surround_weight,
                             dataset_from=str(dataset_from) if dataset_from else None, **extra)
         distiller = Distiller(cfg, run_dir, resume=resume)
