@@ -116,13 +116,18 @@ def parse_teacher_spec(spec: str) -> TeacherController:
 
 def make_controller(spec: str) -> Controller:
     """'scripted' for the baseline, 'teacher' (or 'teacher-fov', limited to what the camera saw; either with
-    options, see `parse_teacher_spec`) for the privileged planner, or a checkpoint path."""
+    options, see `parse_teacher_spec`) for the privileged planner, 'teacher-memory' (`policy.memory_planner`)
+    for that planner on the robot's depth memory, or a checkpoint path."""
     if spec == "scripted":
         from policy.scripted import ScriptedController
 
         return ScriptedController()
     if spec.partition(":")[0] in ("teacher", "teacher-fov"):
         return parse_teacher_spec(spec)
+    if spec.partition(":")[0] == "teacher-memory":
+        from policy.memory_planner import parse_memory_planner_spec
+
+        return parse_memory_planner_spec(spec)
     from policy.checkpoint import load_controller
 
     return load_controller(spec)

@@ -180,7 +180,7 @@ def eval_cmd(
     scenario: Annotated[str, typer.Option(help="Built-in scenario name or a TOML file.")] = "dynamic8",
     episodes: Annotated[int, typer.Option(min=1, help="Episodes; episode i uses seed + i.")] = 200,
     seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
-    policy: Annotated[str, typer.Option(help="'shipped', 'scripted', a checkpoint path, or 'teacher' / 'teacher-fov' (the privileged planner; options as :gap=0.2,memory=2.0,crossing=full).")] = DEFAULT_POLICY,
+    policy: Annotated[str, typer.Option(help="'shipped', 'scripted', a checkpoint path, or 'teacher' / 'teacher-fov' (the privileged planner; options as :gap=0.2,memory=2.0,crossing=full), or 'teacher-memory' (that planner on the robot's depth memory; :gap=M,steps=N,spread=V).")] = DEFAULT_POLICY,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the summary as JSON here.")] = None,
     plot: Annotated[Path | None, typer.Option(help="Write a trajectory plot (PNG) of the first episodes.")] = None,
     plot_episodes: Annotated[int, typer.Option(help="Episodes drawn in the plot.")] = 8,
@@ -206,6 +206,13 @@ def eval_cmd(
 
         try:
             parse_teacher_spec(policy)
+        except ValueError as exc:
+            _fail(f"policy {policy}: {exc}")
+    elif policy.partition(":")[0] == "teacher-memory":
+        from policy.memory_planner import parse_memory_planner_spec
+
+        try:
+            parse_memory_planner_spec(policy)
         except ValueError as exc:
             _fail(f"policy {policy}: {exc}")
     elif policy != "scripted":

@@ -1,0 +1,63 @@
+"""The teacher's planner on the robot's own depth memory (`policy.memory_planner`, `teacher-memory`)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from policy.evaluation import make_controller, run_episode
+from policy.memory_planner import MemoryPlannerController, memory_obstacles, parse_memory_planner_spec
+from sim.env import CrowdNavEnv
+
+
+def test_the_memory_holds_the_cylinder_ahead_where_it_is() -> None:
+    env = CrowdNavEnv(scenario="static4")
+    for seed in range(40):
+        obs, _ = env.reset(seed=seed)
+        for step in range(60):
+            state = env.privileged_state()
+            x, y, yaw = state["robot_pose"]
+            c, s = np.cos(yaw), np.sin(yaw)
+            local = (state["obstacle_xy"] - (x, y)) @ np.array([[c, -s], [s, c]])
+            distance = np.hypot(*local.T)
+            i = int(np.argmin(distance))
+            if step >= 3 and distance[i] < 1.0 and abs(np.arctan2(local[i, 1], local[i, 0])) < np.radians(15):
+                points, age = memory_obstacles(obs)
+                assert len(points) == len(age) and age.min() == 0.0 and age.max() <= 1.4 + 1e-9
+                surface = np.hypot(*(points - local[i]).T) - env.world.obstacle_radius
+                assert np.abs(surface).min() < 0.05, "a remembered point on the cylinder's surface"
+                return
+            obs, _r, terminated, truncated, _info = env.step(np.array([0.3, 0.0]))
+            if terminated or truncated:
+                break
+    pytest.fail("no static4 state with a cylinder ahead")
+
+
+def test_the_memory_planner_reaches_the_target_and_plans_without_the_targets_base() -> None:
+    env = CrowdNavEnv(scenario="static4")
+    controller = make_controller("teacher-memory")
+    assert isinstance(controller, MemoryPlannerController)
+    outcomes = [run_episode(env, controller, i, seed=i).outcome for i in range(3)]
+    assert outcomes.count("success") >= 2, outcomes
+    obs, _ = env.reset(seed=0)
+    controller.bind(env)
+    for _ in range(5):
+        obs, *_ = env.step(controller.act(obs))
+    state = controller.plan_state(obs)
+    target = env.privileged_state()["target_xy"]
+    assert len(state["obstacle_xy"]) and np.hypot(*(state["obstacle_xy"] - target).T).min() > 0.08
+    assert np.all(state["berth_m"] >= 0.0)
+
+
+def test_its_options_are_read_and_bad_ones_refused(tmp_path) -> None:
+    planner = parse_memory_planner_spec("teacher-memory:gap=0.25,steps=20,spread=0")
+    assert (planner.steps, planner.spread, planner.planner.config.safety_gap_m) == (20, 0.0, 0.25)
+    for bad in ("teacher-memory:steps=0", "teacher-memory:steps=2.5", "teacher-memory:gap=0", "teacher-memory:fov=1"):
+        with pytest.raises(ValueError):
+            parse_memory_planner_spec(bad)
+    proc = subprocess.run([sys.executable, "-m", "robot.cli", "eval", "--policy", "teacher-memory:steps=30",
+                           "--episodes", "1"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "1 to the 20 frames" in proc.stderr and "Traceback" not in proc.stderr
