@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from static4_scenes import cylinder_ahead_states
 
 from policy.checkpoint import load_agent, save_policy
 from policy.command_clearance import (
@@ -100,37 +101,23 @@ def test_the_gaps_from_real_frames_match_the_true_obstacles() -> None:
     straight = int(np.flatnonzero(((COMMANDS[:, 0] == COMMANDS[:, 0].max()) & (COMMANDS[:, 1] == 0)).numpy())[0])
     env = CrowdNavEnv(scenario="static4")
     checked = 0
-    for seed in range(40):
-        obs, _ = env.reset(seed=seed)
-        for step in range(60):
-            state = env.privileged_state()
-            x, y, yaw = state["robot_pose"]
-            c, s = np.cos(yaw), np.sin(yaw)
-            local = (state["obstacle_xy"] - (x, y)) @ np.array([[c, -s], [s, c]])
-            distance = np.hypot(*local.T)
-            bearing = np.degrees(np.arctan2(local[:, 1], local[:, 0]))
-            i = int(np.argmin(distance))
-            if step >= 3 and distance[i] < 1.0 and abs(bearing[i]) < 15:
-                with torch.no_grad():
-                    features = grown.encoder(obs_to_tensors(obs))[0, -grown.encoder.clearance_features:]
-                gaps = features.reshape(78, 2).numpy() * CAP_M
-                true = _true_gaps(env, arcs.numpy(), times.numpy())
-                # The forward commands the cylinder ahead bounds: what else is near may be out of view.
-                forward = ((COMMANDS[:, 0] >= 0.3) & (COMMANDS[:, 1].abs() <= 0.5)).numpy()
-                near = forward & (true < 0.2)
-                assert near.sum() >= 6 and near[straight]
-                # A profile sector is its nearest depth at its centre column's bearing (up to 2 degrees off,
-                # 4 cm at 1 m), so the memory errs a few cm on the near side, never far on the far one.
-                error = gaps[near, 1] - true[near]
-                assert np.median(np.abs(error)) < 0.06 and np.abs(error).max() < 0.1
-                assert error.max() < CELL_M
-                assert gaps[straight, 1] < gaps[:, 1].max() - 0.2, "turning away keeps more room"
-                checked += 1
-                break
-            obs, _r, terminated, truncated, _info = env.step(np.array([0.3, 0.0]))
-            if terminated or truncated:
-                break
-        if checked >= 3:
+    for obs, _local, _i in cylinder_ahead_states(env, max_distance_m=1.0, max_bearing_deg=15):
+        with torch.no_grad():
+            features = grown.encoder(obs_to_tensors(obs))[0, -grown.encoder.clearance_features:]
+        gaps = features.reshape(78, 2).numpy() * CAP_M
+        true = _true_gaps(env, arcs.numpy(), times.numpy())
+        # The forward commands the cylinder ahead bounds: what else is near may be out of view.
+        forward = ((COMMANDS[:, 0] >= 0.3) & (COMMANDS[:, 1].abs() <= 0.5)).numpy()
+        near = forward & (true < 0.2)
+        assert near.sum() >= 6 and near[straight]
+        # A profile sector is its nearest depth at its centre column's bearing (up to 2 degrees off, 4 cm
+        # at 1 m), so the memory errs a few cm on the near side, never far on the far one.
+        error = gaps[near, 1] - true[near]
+        assert np.median(np.abs(error)) < 0.06 and np.abs(error).max() < 0.1
+        assert error.max() < CELL_M
+        assert gaps[straight, 1] < gaps[:, 1].max() - 0.2, "turning away keeps more room"
+        checked += 1
+        if checked == 3:
             break
     assert checked == 3
 

@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from static4_scenes import cylinder_ahead_states
 
 from policy.evaluation import make_controller, run_episode
 from policy.memory_planner import MemoryPlannerController, memory_obstacles, parse_memory_planner_spec
@@ -15,24 +16,12 @@ from sim.env import CrowdNavEnv
 
 def test_the_memory_holds_the_cylinder_ahead_where_it_is() -> None:
     env = CrowdNavEnv(scenario="static4")
-    for seed in range(40):
-        obs, _ = env.reset(seed=seed)
-        for step in range(60):
-            state = env.privileged_state()
-            x, y, yaw = state["robot_pose"]
-            c, s = np.cos(yaw), np.sin(yaw)
-            local = (state["obstacle_xy"] - (x, y)) @ np.array([[c, -s], [s, c]])
-            distance = np.hypot(*local.T)
-            i = int(np.argmin(distance))
-            if step >= 3 and distance[i] < 1.0 and abs(np.arctan2(local[i, 1], local[i, 0])) < np.radians(15):
-                points, age = memory_obstacles(obs)
-                assert len(points) == len(age) and age.min() == 0.0 and age.max() <= 1.4 + 1e-9
-                surface = np.hypot(*(points - local[i]).T) - env.world.obstacle_radius
-                assert np.abs(surface).min() < 0.05, "a remembered point on the cylinder's surface"
-                return
-            obs, _r, terminated, truncated, _info = env.step(np.array([0.3, 0.0]))
-            if terminated or truncated:
-                break
+    for obs, local, i in cylinder_ahead_states(env, max_distance_m=1.0, max_bearing_deg=15):
+        points, age = memory_obstacles(obs)
+        assert len(points) == len(age) and age.min() == 0.0 and age.max() <= 1.4 + 1e-9
+        surface = np.hypot(*(points - local[i]).T) - env.world.obstacle_radius
+        assert np.abs(surface).min() < 0.05, "a remembered point on the cylinder's surface"
+        return
     pytest.fail("no static4 state with a cylinder ahead")
 
 
