@@ -229,20 +229,20 @@ class Actor(nn.Module):
             self.command_count = len(self.commands)
             self.net = mlp(base, hidden, self.command_count)
             if clearance_features:
-                if clearance_features % len(self.commands):
+                if clearance_features % self.command_count:
                     raise ValueError(f"clearance_features {clearance_features}: not a whole number per command")
                 # Each command's score gains a term from its own gaps, its (v, w) and a summary of the rest
                 # of the features, one small network shared by all 78; its last layer starts at zero, so a
                 # student grown into it acts as before (`policy.distill.grow_command_clearance`).
                 self.clearance_context = nn.Sequential(nn.Linear(base, CLEARANCE_CONTEXT), nn.ReLU())
-                per_command = clearance_features // len(self.commands) + ACTION_DIM + CLEARANCE_CONTEXT
+                per_command = clearance_features // self.command_count + ACTION_DIM + CLEARANCE_CONTEXT
                 self.clearance_head = nn.Sequential(nn.Linear(per_command, CLEARANCE_HIDDEN), nn.ReLU(),
                                                     nn.Linear(CLEARANCE_HIDDEN, 1))
                 nn.init.zeros_(self.clearance_head[-1].weight)
                 nn.init.zeros_(self.clearance_head[-1].bias)
             # Added to the scores before the pick (`NetworkConfig.grid_without_stop`); not in the state dict,
             # so a grid student saved before it loads as it was.
-            pick_bias = torch.zeros(len(self.commands))
+            pick_bias = torch.zeros(self.command_count)
             if without_stop:
                 pick_bias[self.nearest_command(ActionScaler().to_normalised(torch.zeros(1, ACTION_DIM)))] = -1e9
             self.register_buffer("pick_bias", pick_bias, persistent=False)

@@ -201,18 +201,11 @@ def eval_cmd(
 
     _scenario_or_exit(scenario)
     policy = _resolve_policy(policy)
-    if policy.partition(":")[0] in ("teacher", "teacher-fov"):
-        from policy.evaluation import parse_teacher_spec
+    if policy.partition(":")[0] in ("teacher", "teacher-fov", "teacher-memory"):
+        from policy.evaluation import make_controller
 
         try:
-            parse_teacher_spec(policy)
-        except ValueError as exc:
-            _fail(f"policy {policy}: {exc}")
-    elif policy.partition(":")[0] == "teacher-memory":
-        from policy.memory_planner import parse_memory_planner_spec
-
-        try:
-            parse_memory_planner_spec(policy)
+            make_controller(policy)  # a planner spec: parsed here, so a bad option fails before any episode
         except ValueError as exc:
             _fail(f"policy {policy}: {exc}")
     elif policy != "scripted":
