@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -148,20 +147,46 @@ def test_scaled_box_from_rgb_to_sim_depth():
     assert target_depth_from_box(depth, box) == pytest.approx(1.7)
 
 
-def test_cheap_enough_for_every_sim_step():
+def _centre_slices(box: tuple[float, float, float, float]) -> tuple[slice, slice]:
+    """The centre region (30 % of the box, at least the centre pixel) as the module documents it."""
+    x0, y0, x1, y1 = box
+    cx, cy, half_w, half_h = 0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.15 * (x1 - x0), 0.15 * (y1 - y0)
+    rows = slice(max(math.floor(cy - half_h), 0), max(math.ceil(cy + half_h), math.floor(cy) + 1))
+    cols = slice(max(math.floor(cx - half_w), 0), max(math.ceil(cx + half_w), math.floor(cx) + 1))
+    return rows, cols
+
+
+def test_sim_step_path_reads_only_the_centre_and_skips_numpy_median(monkeypatch):
+    """The per-step cost rests on two choices: touch only the centre region, and never call np.median.
+
+    The cost itself is a benchmark figure (`sanav bench detection` reports `target_depth`), never a test
+    assertion on a shared machine; this test pins the choices that keep it low, deterministically.
+    """
     rng = np.random.default_rng(3)
     depth = rng.uniform(0.0, 6.0, (48, 80)).astype(np.float32)
-    boxes = [(30.0, 20.0, 38.0, 32.0), (40.2, 24.1, 41.0, 25.0), (10.0, 5.0, 12.0, 7.0)]
+    boxes = [
+        (30.0, 20.0, 38.0, 32.0),
+        (40.2, 24.1, 41.0, 25.0),
+        (10.0, 5.0, 12.0, 7.0),
+        (0.0, 0.0, 80.0, 48.0),
+    ]
+    reference = []
     for box in boxes:
-        for _ in range(200):
-            target_depth_from_box(depth, box)
-        samples = []
-        for _ in range(5):
-            t0 = time.perf_counter()
-            for _ in range(500):
-                target_depth_from_box(depth, box)
-            samples.append((time.perf_counter() - t0) / 500)
-        assert min(samples) < 20e-6, f"{box}: {1e6 * min(samples):.1f} us per call"
+        region = depth[_centre_slices(box)]
+        reference.append(float(np.median(region[(region >= D435_MIN_Z_M) & (region <= 10.0)])))
+
+    def forbidden(*_args, **_kwargs):
+        raise AssertionError("np.median / np.percentile on the per-step path")
+
+    for name in ("median", "nanmedian", "percentile", "nanpercentile", "quantile"):
+        monkeypatch.setattr(np, name, forbidden)
+    for box, want in zip(boxes, reference, strict=True):
+        centre = _centre_slices(box)
+        # Valid depth everywhere outside the centre, so any read outside it would move the answer.
+        changed_outside = np.full_like(depth, 0.5)
+        changed_outside[centre] = depth[centre]
+        assert target_depth_from_box(depth, box) == pytest.approx(want), box
+        assert target_depth_from_box(changed_outside, box) == pytest.approx(want), box
 
 
 def test_bench_reports_microseconds():
