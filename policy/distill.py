@@ -812,13 +812,15 @@ class Distiller:
                "rollout_outcomes": json.dumps(outcomes), f"eval_success_{cfg.eval_scenario}": success,
                "collect_s": round(t1 - t0, 1), "train_s": round(t2 - t1, 1),
                "wall_clock_s": round(wall_clock_s, 1)}
-        append_csv_row(log_path, row)
-        print(json.dumps(row), file=sys.stderr, flush=True)
         extra = {"recipe": "dagger-distillation", "round": r, "eval_success": success,
                  "wall_clock_s": wall_clock_s, "config": asdict(cfg)}
         save_policy(self.run_dir / "policy.pt", "san-td3", self.agent, extra)
         if success >= self.best:
             self.best = success
             save_policy(self.run_dir / "best_policy.pt", "san-td3", self.agent, extra)
+        # Saved first, then logged (as in the PPO fine-tune): whoever acts on a new row finds that round's
+        # policy on disk, and a stop in between loses at most the row, never logs one twice.
         self._save_checkpoint(r, wall_clock_s)
+        append_csv_row(log_path, row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
         self.next_round = r + 1
