@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from policy.detection.bench import bench_target_depth
-from policy.detection.target_depth import D435_MIN_Z_M, scale_box_xyxy, target_depth_from_box
+from policy.detection.target_depth import D435_MAX_Z_M, D435_MIN_Z_M, scale_box_xyxy, target_depth_from_box
 
 
 def _depth(h: int = 48, w: int = 80, value: float = 3.0) -> np.ndarray:
@@ -173,7 +173,7 @@ def test_sim_step_path_reads_only_the_centre_and_skips_numpy_median(monkeypatch)
     reference = []
     for box in boxes:
         region = depth[_centre_slices(box)]
-        reference.append(float(np.median(region[(region >= D435_MIN_Z_M) & (region <= 10.0)])))
+        reference.append(float(np.median(region[(region >= D435_MIN_Z_M) & (region <= D435_MAX_Z_M)])))
 
     def forbidden(*_args, **_kwargs):
         raise AssertionError("np.median / np.percentile on the per-step path")
