@@ -23,7 +23,7 @@ import math
 import sys
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +78,10 @@ class PpoConfig:
     entropy_weight: float = 0.0
     critic_warmup_iterations: int = 5
     reward: str = "paper"
+    collision_reward: float | None = None
+    """Terminal reward of a collision in place of sim/reward.py's (None: keep it). Lower weighs a crash
+    heavier against the seconds of a detour: the students crash where their teacher does not, and all but
+    never time out, so the trade the step penalty sets is one a fine-tune may move."""
     reward_scale: float = 0.1
     max_grad_norm: float = 0.5
     num_threads: int = 2
@@ -92,6 +96,8 @@ class PpoConfig:
             raise ValueError("slots: at least one scenario to train on")
         if self.reward not in REWARDS:
             raise ValueError(f"reward {self.reward!r}: one of {', '.join(REWARDS)}")
+        if self.collision_reward is not None and not self.collision_reward < 0:
+            raise ValueError(f"collision_reward {self.collision_reward}: must be below 0")
         if not 1 <= self.workers <= len(self.slots):
             raise ValueError(f"workers {self.workers}: 1 to the {len(self.slots)} slots")
         if self.temperature <= 0:
@@ -155,10 +161,14 @@ def _stack(observations: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {key: np.stack([o[key] for o in observations]) for key in observations[0]}
 
 
-def _reward_config(name: str) -> RewardConfig:
-    if name == "paper":
-        return RewardConfig()
-    return RewardConfig(view_visible=0.0, view_lost=0.0, centre_gain=0.0, obstacle_gain=0.0, risk_gain=0.0)
+def reward_config(config: PpoConfig) -> RewardConfig:
+    """The env reward the run trains on: its --reward terms, with --collision-reward where given."""
+    base = RewardConfig()
+    if config.reward == "progress":
+        base = replace(base, view_visible=0.0, view_lost=0.0, centre_gain=0.0, obstacle_gain=0.0, risk_gain=0.0)
+    if config.collision_reward is not None:
+        base = replace(base, collision=config.collision_reward)
+    return base
 
 
 def log_probs(encoder, actor, obs: dict[str, torch.Tensor], temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -189,7 +199,7 @@ class RolloutWorker:
         self.anchor_encoder, self.anchor_actor = anchor.encoder.eval(), anchor.actor.eval()
         self.critic = Critic(self.agent.encoder.out_features)
         self.commands = self.agent.scaler.to_raw(self.agent.actor.commands).numpy()
-        self.envs = [CrowdNavEnv(scenario=name, reward=_reward_config(config.reward)) for name in slots]
+        self.envs = [CrowdNavEnv(scenario=name, reward=reward_config(config)) for name in slots]
         self.obs: list[dict[str, np.ndarray]] | None = None
         self.elapsed = np.zeros(len(self.envs))
 

@@ -15,7 +15,9 @@ import torch
 from policy.checkpoint import SHIPPED_POLICY, load_agent, save_policy
 from policy.ppo_finetune import CRITIC_STATE, PpoConfig, PpoFinetuner, critic_state, gae, kl_from_anchor
 from policy.trainer import TrainConfig, make_agent
+from safety.rules import Outcome
 from sim.env import CrowdNavEnv
+from sim.reward import RewardConfig, RewardInputs, reward_terms
 
 
 def _tiny(**changes) -> PpoConfig:
@@ -163,6 +165,20 @@ def test_the_progress_reward_keeps_only_the_step_progress_and_terminal_terms(tmp
         assert reward == pytest.approx(terms["step"] + terms["distance"] + terms["terminal"])
     with pytest.raises(ValueError, match="reward"):
         _tiny(reward="dense")
+
+
+def test_a_collision_reward_replaces_the_crash_term_alone_and_must_be_a_penalty(tmp_path) -> None:
+    tuner = PpoFinetuner(_tiny(reward="progress", collision_reward=-60.0, iterations=1), tmp_path / "run")
+    used = tuner.envs[0].reward_config
+    assert used.collision == -60.0 and used.success == RewardConfig().success
+    assert used.risk_gain == used.centre_gain == 0.0  # the progress reward's cuts still hold
+    crash = RewardInputs(target_gap_m=2.0, previous_target_gap_m=2.0, clearance_m=0.0, previous_clearance_m=0.0,
+                         target_detected=False, target_u=0.0, obstacle_depth_m=np.zeros(0),
+                         outcome=Outcome.COLLISION_OBSTACLE)
+    assert reward_terms(crash, used)["terminal"] == -60.0
+    assert PpoFinetuner(_tiny(iterations=1), tmp_path / "plain").envs[0].reward_config == RewardConfig()
+    with pytest.raises(ValueError, match="collision_reward"):
+        _tiny(collision_reward=5.0)
 
 
 def test_two_worker_processes_step_every_slot_and_join_in_worker_order(tmp_path) -> None:
