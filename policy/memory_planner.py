@@ -1,13 +1,15 @@
 """The teacher's planner on the robot's own depth memory: how far what the robot remembers can take it (ours).
 
-`sanav eval --policy teacher-memory[:gap=M,steps=N,spread=V]`. The privileged teacher plans round the true
+`sanav eval --policy teacher-memory[:gap=M,steps=N,spread=V,track=1]`. The privileged teacher plans round the true
 obstacles; the student has only its depth memory, the horizon-line profile of its last frames carried into
 the present frame by dead reckoning (`policy.ego_memory.remembered_points`). This planner is the teacher
 with those points as its obstacles, each point's berth grown by `spread` m for every second since it was
 seen. It still reads the true target (and the pose, only to put the points into the world frame), and it
 leaves the target's own base out of the points, so it measures what the memory says of the obstacles:
 an evaluation ceiling, never deployable. Where the student comes near it, the student is short of
-information, not of imitation.
+information, not of imitation. With `track=1` each point is first carried forward by the velocity the
+profile tracker gives its blob (`policy.obstacle_tracker`, what `sanav distill --ego-tracking` feeds the
+student) and planned as moving on at it: the ceiling of a memory that follows the walkers it saw.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from policy.ego_memory import EGO_STEPS, remembered_points, sector_bearings
+from policy.ego_memory import EGO_STEPS, remembered_points, sector_bearings, sector_width_rad
+from policy.obstacle_tracker import track_forward
 from policy.teacher import PrivilegedTeacher, TeacherConfig
 from robot.platform import CONTROL_PERIOD_S
 from sim.layout import TARGET_BASE_RADIUS_M
@@ -33,17 +36,22 @@ FAR_WALL = np.array([[100.0, 100.0, 101.0, 101.0, 0.5]])
 """The planner's only wall box, out of reach: the walls it plans round are the ones in the memory."""
 
 
-def memory_obstacles(obs: dict[str, np.ndarray], steps: int = EGO_STEPS) -> tuple[np.ndarray, np.ndarray]:
-    """One observation -> the remembered profile points in the present robot frame (N, 2) and the seconds
-    since each was seen (N,)."""
+def memory_obstacles(obs: dict[str, np.ndarray], steps: int = EGO_STEPS, track: bool = False
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One observation -> the remembered profile points in the present robot frame (N, 2), the seconds
+    since each was seen (N,) and the velocity each is given (N, 2): zero, or with `track` its blob's tracked
+    velocity, the point then carried forward by it to where it should be now."""
     depth_history = torch.as_tensor(obs["depth_history"], dtype=torch.float32)[None]
     action_history = torch.as_tensor(obs["action_history"], dtype=torch.float32)[None]
     valid = torch.as_tensor(obs["history_mask"] > 0.5, dtype=torch.float32)[None]
-    x, y, _z, seen = remembered_points(depth_history, action_history, valid, steps,
-                                       sector_bearings(depth_history.shape[-1]))
-    x, y, seen = x[0].numpy(), y[0].numpy(), seen[0].numpy() > 0.5
+    bins = depth_history.shape[-1]
+    x, y, z, seen = remembered_points(depth_history, action_history, valid, steps, sector_bearings(bins))
+    velocity = torch.zeros(*x.shape, 2)
+    if track:
+        x, y, velocity = track_forward(x, y, z, seen, CONTROL_PERIOD_S, sector_width_rad(bins))
+    x, y, seen, velocity = x[0].numpy(), y[0].numpy(), seen[0].numpy() > 0.5, velocity[0].numpy()
     age = np.broadcast_to((np.arange(x.shape[0])[::-1] * CONTROL_PERIOD_S)[:, None], x.shape)
-    return np.stack((x[seen], y[seen]), axis=-1), age[seen].astype(float)
+    return np.stack((x[seen], y[seen]), axis=-1), age[seen].astype(float), velocity[seen].astype(float)
 
 
 class _MemoryTeacher(PrivilegedTeacher):
@@ -54,18 +62,17 @@ class _MemoryTeacher(PrivilegedTeacher):
 
     def believed_obstacles(self, state: dict[str, np.ndarray], usable: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        xy = state["obstacle_xy"][usable]
-        return xy, np.zeros_like(xy), state["berth_m"][usable]
+        return state["obstacle_xy"][usable], state["obstacle_vel"][usable], state["berth_m"][usable]
 
 
 class MemoryPlannerController:
     """The Controller behind `teacher-memory`: reads the observation's histories and the env's target."""
 
-    def __init__(self, safety_gap_m: float = SAFETY_GAP_M, steps: int = EGO_STEPS, spread_mps: float = SPREAD_MPS
-                 ) -> None:
+    def __init__(self, safety_gap_m: float = SAFETY_GAP_M, steps: int = EGO_STEPS, spread_mps: float = SPREAD_MPS,
+                 track: bool = False) -> None:
         if not 1 <= steps <= HISTORY_LEN:
             raise ValueError(f"steps {steps}: 1 to the {HISTORY_LEN} frames of the history")
-        self.steps, self.spread = steps, spread_mps
+        self.steps, self.spread, self.track = steps, spread_mps, track
         self.planner = _MemoryTeacher(0.0, FAR_WALL, TeacherConfig(safety_gap_m=safety_gap_m))
         self.env = None
         self.name = "teacher-memory"
@@ -79,24 +86,26 @@ class MemoryPlannerController:
     def plan_state(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
         """The planner's state: the memory's points in the world frame, the true pose and target."""
         truth = self.env.privileged_state()
-        points, age = memory_obstacles(obs, self.steps)
+        points, age, velocity = memory_obstacles(obs, self.steps, self.track)
         x, y, yaw = truth["robot_pose"]
         c, s = np.cos(yaw), np.sin(yaw)
         world = np.stack((x + c * points[:, 0] - s * points[:, 1], y + s * points[:, 0] + c * points[:, 1]), -1)
+        world_velocity = np.stack((c * velocity[:, 0] - s * velocity[:, 1], s * velocity[:, 0] + c * velocity[:, 1]), -1)
         keep = np.hypot(*(world - truth["target_xy"]).T) > TARGET_BASE_RADIUS_M + TARGET_MARGIN_M
         return {"robot_pose": truth["robot_pose"], "robot_twist": truth["robot_twist"],
                 "target_xy": truth["target_xy"], "obstacle_xy": world[keep],
-                "obstacle_vel": np.zeros((int(keep.sum()), 2)), "berth_m": self.spread * age[keep]}
+                "obstacle_vel": world_velocity[keep], "berth_m": self.spread * age[keep]}
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return self.planner.act(self.plan_state(obs)).astype(np.float32)
 
 
-MEMORY_OPTIONS = {"gap": "safety_gap_m", "steps": "steps", "spread": "spread_mps"}
+MEMORY_OPTIONS = {"gap": "safety_gap_m", "steps": "steps", "spread": "spread_mps", "track": "track"}
 
 
 def parse_memory_planner_spec(spec: str) -> MemoryPlannerController:
-    """'teacher-memory', optionally with ':gap=M,steps=N,spread=V' (gap > 0, N frames 1-20, V >= 0)."""
+    """'teacher-memory', optionally with ':gap=M,steps=N,spread=V,track=T' (gap > 0, N frames 1-20, V >= 0,
+    T 0 or 1)."""
     _kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {}
     for item in filter(None, options.split(",")):
@@ -108,8 +117,10 @@ def parse_memory_planner_spec(spec: str) -> MemoryPlannerController:
         ok = key in MEMORY_OPTIONS and (number > 0.0 if key == "gap" else number >= 0.0)
         if key == "steps":
             ok = ok and number.is_integer()
+        if key == "track":
+            ok = ok and number in (0.0, 1.0)
         if not ok:
-            raise ValueError(f"teacher-memory option {item!r}: expected gap=M (> 0), steps=N (1-{HISTORY_LEN}) or "
-                             "spread=V (>= 0)")
-        kwargs[MEMORY_OPTIONS[key]] = int(number) if key == "steps" else number
+            raise ValueError(f"teacher-memory option {item!r}: expected gap=M (> 0), steps=N (1-{HISTORY_LEN}), "
+                             "spread=V (>= 0) or track=0|1")
+        kwargs[MEMORY_OPTIONS[key]] = int(number) if key == "steps" else bool(number) if key == "track" else number
     return MemoryPlannerController(**kwargs)

@@ -17,8 +17,8 @@ from sim.env import CrowdNavEnv
 def test_the_memory_holds_the_cylinder_ahead_where_it_is() -> None:
     env = CrowdNavEnv(scenario="static4")
     for obs, local, i in cylinder_ahead_states(env, max_distance_m=1.0, max_bearing_deg=15):
-        points, age = memory_obstacles(obs)
-        assert len(points) == len(age) and age.min() == 0.0 and age.max() <= 1.4 + 1e-9
+        points, age, velocity = memory_obstacles(obs)
+        assert len(points) == len(age) == len(velocity) and not velocity.any() and age.min() == 0.0 and age.max() <= 1.4 + 1e-9
         surface = np.hypot(*(points - local[i]).T) - env.world.obstacle_radius
         assert np.abs(surface).min() < 0.05, "a remembered point on the cylinder's surface"
         return
@@ -42,11 +42,41 @@ def test_the_memory_planner_reaches_the_target_and_plans_without_the_targets_bas
 
 
 def test_its_options_are_read_and_bad_ones_refused(tmp_path) -> None:
-    planner = parse_memory_planner_spec("teacher-memory:gap=0.25,steps=20,spread=0")
-    assert (planner.steps, planner.spread, planner.planner.config.safety_gap_m) == (20, 0.0, 0.25)
-    for bad in ("teacher-memory:steps=0", "teacher-memory:steps=2.5", "teacher-memory:gap=0", "teacher-memory:fov=1"):
+    planner = parse_memory_planner_spec("teacher-memory:gap=0.25,steps=20,spread=0,track=1")
+    assert (planner.steps, planner.spread, planner.planner.config.safety_gap_m, planner.track) == (20, 0.0, 0.25, True)
+    assert not parse_memory_planner_spec("teacher-memory").track
+    for bad in ("teacher-memory:steps=0", "teacher-memory:steps=2.5", "teacher-memory:gap=0", "teacher-memory:fov=1",
+                "teacher-memory:track=2"):
         with pytest.raises(ValueError):
             parse_memory_planner_spec(bad)
     proc = subprocess.run([sys.executable, "-m", "robot.cli", "eval", "--policy", "teacher-memory:steps=30",
                            "--episodes", "1"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "1 to the 20 frames" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_tracking_memory_plans_the_walkers_it_saw_as_moving_the_way_they_walk() -> None:
+    """Standing still in dynamic4 (so dead reckoning is exact), the points near a walker the camera sees mostly
+    get its direction of travel; without `track` they get none."""
+    env = CrowdNavEnv(scenario="dynamic4")
+    tracking, plain = MemoryPlannerController(track=True), MemoryPlannerController()
+    agreement = []
+    for seed in range(6):
+        obs, _ = env.reset(seed=seed)
+        tracking.bind(env)
+        plain.bind(env)
+        for _ in range(25):
+            obs, _r, terminated, truncated, _info = env.step(np.zeros(2, np.float32))
+            if terminated or truncated:
+                break
+            state, truth = tracking.plan_state(obs), env.privileged_state()
+            assert not plain.plan_state(obs)["obstacle_vel"].any()
+            for xy, vel in zip(truth["obstacle_xy"], truth["obstacle_vel"], strict=True):
+                near = np.hypot(*(state["obstacle_xy"] - xy).T) < env.world.obstacle_radius + 0.1
+                if near.sum() >= 2 and np.hypot(*vel) > 0.15:
+                    given = state["obstacle_vel"][near].mean(axis=0)
+                    agreement.append(float(given @ vel) / (np.hypot(*given) * np.hypot(*vel) + 1e-9))
+    assert len(agreement) >= 10, "no walker seen near enough, long enough"
+    agreement = np.array(agreement)
+    # The blob tracker on 16 sectors is noisy (a blob pairs with a neighbour now and then, and a new one has no
+    # velocity yet), but most walkers get their heading.
+    assert (agreement > 0.5).mean() > 0.5 and (agreement > 0.5).sum() > 3 * (agreement < -0.5).sum(), agreement
