@@ -1,6 +1,6 @@
 """The teacher's planner on the robot's own depth memory: how far what the robot remembers can take it (ours).
 
-`sanav eval --policy teacher-memory[:gap=M,steps=N,spread=V,track=1]`. The privileged teacher plans round the true
+`sanav eval --policy teacher-memory[:gap=M,steps=N,spread=V,track=1,predict=1]`. The privileged teacher plans round the true
 obstacles; the student has only its depth memory, the horizon-line profile of its last frames carried into
 the present frame by dead reckoning (`policy.ego_memory.remembered_points`). This planner is the teacher
 with those points as its obstacles, each point's berth grown by `spread` m for every second since it was
@@ -8,8 +8,10 @@ seen. It still reads the true target (and the pose, only to put the points into 
 leaves the target's own base out of the points, so it measures what the memory says of the obstacles:
 an evaluation ceiling, never deployable. Where the student comes near it, the student is short of
 information, not of imitation. With `track=1` each point is first carried forward by the velocity the
-profile tracker gives its blob (`policy.obstacle_tracker`, what `sanav distill --ego-tracking` feeds the
-student) and planned as moving on at it: the ceiling of a memory that follows the walkers it saw.
+profile tracker gives its blob (`policy.obstacle_tracker`), to where it should be now, as the second map of
+`sanav distill --ego-tracking` holds it: the ceiling of a memory that follows the walkers it saw. With
+`predict=1` as well, the planner also takes each point to move on at that velocity over its look-ahead, as
+the privileged teacher does with the true velocities.
 """
 
 from __future__ import annotations
@@ -69,10 +71,12 @@ class MemoryPlannerController:
     """The Controller behind `teacher-memory`: reads the observation's histories and the env's target."""
 
     def __init__(self, safety_gap_m: float = SAFETY_GAP_M, steps: int = EGO_STEPS, spread_mps: float = SPREAD_MPS,
-                 track: bool = False) -> None:
+                 track: bool = False, predict: bool = False) -> None:
         if not 1 <= steps <= HISTORY_LEN:
             raise ValueError(f"steps {steps}: 1 to the {HISTORY_LEN} frames of the history")
-        self.steps, self.spread, self.track = steps, spread_mps, track
+        if predict and not track:
+            raise ValueError("predict=1 plans with the tracked velocities: it needs track=1")
+        self.steps, self.spread, self.track, self.predict = steps, spread_mps, track, predict
         self.planner = _MemoryTeacher(0.0, FAR_WALL, TeacherConfig(safety_gap_m=safety_gap_m))
         self.env = None
         self.name = "teacher-memory"
@@ -94,18 +98,20 @@ class MemoryPlannerController:
         keep = np.hypot(*(world - truth["target_xy"]).T) > TARGET_BASE_RADIUS_M + TARGET_MARGIN_M
         return {"robot_pose": truth["robot_pose"], "robot_twist": truth["robot_twist"],
                 "target_xy": truth["target_xy"], "obstacle_xy": world[keep],
-                "obstacle_vel": world_velocity[keep], "berth_m": self.spread * age[keep]}
+                "obstacle_vel": world_velocity[keep] * float(self.predict), "berth_m": self.spread * age[keep]}
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return self.planner.act(self.plan_state(obs)).astype(np.float32)
 
 
-MEMORY_OPTIONS = {"gap": "safety_gap_m", "steps": "steps", "spread": "spread_mps", "track": "track"}
+MEMORY_OPTIONS = {"gap": "safety_gap_m", "steps": "steps", "spread": "spread_mps", "track": "track",
+                  "predict": "predict"}
+FLAGS = ("track", "predict")
 
 
 def parse_memory_planner_spec(spec: str) -> MemoryPlannerController:
-    """'teacher-memory', optionally with ':gap=M,steps=N,spread=V,track=T' (gap > 0, N frames 1-20, V >= 0,
-    T 0 or 1)."""
+    """'teacher-memory', optionally with ':gap=M,steps=N,spread=V,track=T,predict=P' (gap > 0, N frames 1-20,
+    V >= 0, T and P 0 or 1)."""
     _kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {}
     for item in filter(None, options.split(",")):
@@ -117,10 +123,10 @@ def parse_memory_planner_spec(spec: str) -> MemoryPlannerController:
         ok = key in MEMORY_OPTIONS and (number > 0.0 if key == "gap" else number >= 0.0)
         if key == "steps":
             ok = ok and number.is_integer()
-        if key == "track":
+        if key in FLAGS:
             ok = ok and number in (0.0, 1.0)
         if not ok:
             raise ValueError(f"teacher-memory option {item!r}: expected gap=M (> 0), steps=N (1-{HISTORY_LEN}), "
-                             "spread=V (>= 0) or track=0|1")
-        kwargs[MEMORY_OPTIONS[key]] = int(number) if key == "steps" else bool(number) if key == "track" else number
+                             "spread=V (>= 0), track=0|1 or predict=0|1")
+        kwargs[MEMORY_OPTIONS[key]] = int(number) if key == "steps" else bool(number) if key in FLAGS else number
     return MemoryPlannerController(**kwargs)

@@ -42,11 +42,13 @@ def test_the_memory_planner_reaches_the_target_and_plans_without_the_targets_bas
 
 
 def test_its_options_are_read_and_bad_ones_refused(tmp_path) -> None:
-    planner = parse_memory_planner_spec("teacher-memory:gap=0.25,steps=20,spread=0,track=1")
-    assert (planner.steps, planner.spread, planner.planner.config.safety_gap_m, planner.track) == (20, 0.0, 0.25, True)
-    assert not parse_memory_planner_spec("teacher-memory").track
+    planner = parse_memory_planner_spec("teacher-memory:gap=0.25,steps=20,spread=0,track=1,predict=1")
+    assert (planner.steps, planner.spread, planner.planner.config.safety_gap_m) == (20, 0.0, 0.25)
+    assert planner.track and planner.predict
+    plain = parse_memory_planner_spec("teacher-memory")
+    assert not plain.track and not plain.predict
     for bad in ("teacher-memory:steps=0", "teacher-memory:steps=2.5", "teacher-memory:gap=0", "teacher-memory:fov=1",
-                "teacher-memory:track=2"):
+                "teacher-memory:track=2", "teacher-memory:predict=1"):
         with pytest.raises(ValueError):
             parse_memory_planner_spec(bad)
     proc = subprocess.run([sys.executable, "-m", "robot.cli", "eval", "--policy", "teacher-memory:steps=30",
@@ -56,9 +58,9 @@ def test_its_options_are_read_and_bad_ones_refused(tmp_path) -> None:
 
 def test_a_tracking_memory_plans_the_walkers_it_saw_as_moving_the_way_they_walk() -> None:
     """Standing still in dynamic4 (so dead reckoning is exact), the points near a walker the camera sees mostly
-    get its direction of travel; without `track` they get none."""
+    get its direction of travel with `predict`; with `track` alone they are carried but planned standing."""
     env = CrowdNavEnv(scenario="dynamic4")
-    tracking, plain = MemoryPlannerController(track=True), MemoryPlannerController()
+    tracking, plain = MemoryPlannerController(track=True, predict=True), MemoryPlannerController(track=True)
     agreement = []
     for seed in range(6):
         obs, _ = env.reset(seed=seed)
