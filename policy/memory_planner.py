@@ -24,7 +24,7 @@ import torch
 from policy.ego_memory import EGO_STEPS, remembered_points, sector_bearings, sector_width_rad
 from policy.obstacle_tracker import track_forward
 from policy.teacher import PrivilegedTeacher, TeacherConfig
-from robot.platform import CONTROL_PERIOD_S
+from robot.platform import CONTROL_PERIOD_S, AccelerationLimits
 from sim.layout import TARGET_BASE_RADIUS_M
 from sim.observation import HISTORY_LEN
 
@@ -47,7 +47,10 @@ def memory_obstacles(obs: dict[str, np.ndarray], steps: int = EGO_STEPS, track: 
     action_history = torch.as_tensor(obs["action_history"], dtype=torch.float32)[None]
     valid = torch.as_tensor(obs["history_mask"] > 0.5, dtype=torch.float32)[None]
     bins = depth_history.shape[-1]
-    x, y, z, seen = remembered_points(depth_history, action_history, valid, steps, sector_bearings(bins))
+    # The tracker pairs blobs across frames, so its dead reckoning models the base's acceleration limits (as the
+    # student's tracking map does): without them a static cylinder seems to move while the robot speeds up.
+    x, y, z, seen = remembered_points(depth_history, action_history, valid, steps, sector_bearings(bins),
+                                      accel=AccelerationLimits() if track else None)
     velocity = torch.zeros(*x.shape, 2)
     if track:
         x, y, velocity = track_forward(x, y, z, seen, CONTROL_PERIOD_S, sector_width_rad(bins))
