@@ -1,17 +1,19 @@
-"""The teacher's planner on the robot's own depth memory: how far what the robot remembers can take it (ours).
+"""The teacher's planner on the robot's own depth memory: what one reading of that memory makes of it (ours).
 
-`sanav eval --policy teacher-memory[:gap=M,steps=N,spread=V,track=1,predict=1]`. The privileged teacher plans round the true
-obstacles; the student has only its depth memory, the horizon-line profile of its last frames carried into
-the present frame by dead reckoning (`policy.ego_memory.remembered_points`). This planner is the teacher
-with those points as its obstacles, each point's berth grown by `spread` m for every second since it was
-seen. It still reads the true target (and the pose, only to put the points into the world frame), and it
-leaves the target's own base out of the points, so it measures what the memory says of the obstacles:
-an evaluation ceiling, never deployable. Where the student comes near it, the student is short of
-information, not of imitation. With `track=1` each point is first carried forward by the velocity the
-profile tracker gives its blob (`policy.obstacle_tracker`), to where it should be now, as the second map of
-`sanav distill --ego-tracking` holds it: the ceiling of a memory that follows the walkers it saw. With
-`predict=1` as well, the planner also takes each point to move on at that velocity over its look-ahead, as
-the privileged teacher does with the true velocities.
+`sanav eval --policy teacher-memory[:gap=M,steps=N,spread=V,track=1,predict=1]`. The privileged teacher
+plans round the true obstacles; the student has only its depth memory, the horizon-line profile of its
+last frames carried into the present frame by dead reckoning (`policy.ego_memory.remembered_points`). This
+planner is the teacher with those points as its obstacles, each point's berth grown by `spread` m for
+every second since it was seen. It still reads the true target (and the pose, only to put the points into
+the world frame), and it leaves the target's own base out of the points, so it measures what one fixed
+reading of the memory (each point an obstacle standing where it was seen) makes of the obstacles: an
+evaluation planner, never deployable. It was meant as a ceiling of what the memory allows; it is not one,
+since in crossing8 the shipped student gets twice its success rate out of the same frames (README).
+
+With `track=1` each point is first carried forward by the velocity the profile tracker gives its blob
+(`policy.obstacle_tracker`), to where it should be now, as the second map of `sanav distill
+--ego-tracking` holds it. With `predict=1` as well, the planner also takes each point to move on at that
+velocity over its look-ahead, as the privileged teacher does with the true velocities.
 """
 
 from __future__ import annotations
