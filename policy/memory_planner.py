@@ -97,13 +97,13 @@ class MemoryPlannerController:
         truth = self.env.privileged_state()
         points, age, velocity = memory_obstacles(obs, self.steps, self.track)
         x, y, yaw = truth["robot_pose"]
-        c, s = np.cos(yaw), np.sin(yaw)
-        world = np.stack((x + c * points[:, 0] - s * points[:, 1], y + s * points[:, 0] + c * points[:, 1]), -1)
-        world_velocity = np.stack((c * velocity[:, 0] - s * velocity[:, 1], s * velocity[:, 0] + c * velocity[:, 1]), -1)
+        robot_to_world = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+        world = np.array([x, y]) + points @ robot_to_world.T
         keep = np.hypot(*(world - truth["target_xy"]).T) > TARGET_BASE_RADIUS_M + TARGET_MARGIN_M
+        planned_velocity = velocity[keep] @ robot_to_world.T if self.predict else np.zeros((int(keep.sum()), 2))
         return {"robot_pose": truth["robot_pose"], "robot_twist": truth["robot_twist"],
                 "target_xy": truth["target_xy"], "obstacle_xy": world[keep],
-                "obstacle_vel": world_velocity[keep] * float(self.predict), "berth_m": self.spread * age[keep]}
+                "obstacle_vel": planned_velocity, "berth_m": self.spread * age[keep]}
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return self.planner.act(self.plan_state(obs)).astype(np.float32)

@@ -58,7 +58,7 @@ def test_its_options_are_read_and_bad_ones_refused(tmp_path) -> None:
 
 def test_a_tracking_memory_plans_the_walkers_it_saw_as_moving_the_way_they_walk() -> None:
     """Standing still in dynamic4 (so dead reckoning is exact), the points near a walker the camera sees mostly
-    get its direction of travel with `predict`; with `track` alone they are carried but planned standing."""
+    get its direction of travel with `predict`; with `track` alone they are planned with no velocity."""
     env = CrowdNavEnv(scenario="dynamic4")
     tracking, plain = MemoryPlannerController(track=True, predict=True), MemoryPlannerController(track=True)
     agreement = []
