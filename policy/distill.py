@@ -209,7 +209,8 @@ LARGE_ARENA_M = 6.0
 
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
                 memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
-                belief_spread_mps: float | None = None, large_arena_gap_m: float | None = None) -> PrivilegedTeacher:
+                belief_spread_mps: float | None = None, large_arena_gap_m: float | None = None,
+                occlusion: bool = False, belief_coast_s: float = 0.0) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
     `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
@@ -218,7 +219,9 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
     given, replace the planner's defaults; `search` makes it search for a target the robot has not found
     yet (`TeacherConfig.search_until_found`); `belief_spread_mps` plans a limited teacher's obstacles out of
     view where they were last seen (`TeacherConfig.belief_spread_mps`); `large_arena_gap_m`, when given,
-    replaces `safety_gap_m` in arenas larger than `LARGE_ARENA_M`.
+    replaces `safety_gap_m` in arenas larger than `LARGE_ARENA_M`; `occlusion` lets a limited teacher see
+    only what is in the camera's line of sight (`TeacherConfig.occlusion`), and `belief_coast_s` carries a
+    believed obstacle on by its last-seen velocity (`TeacherConfig.belief_coast_s`).
     """
     obstacles = env.scenario.obstacles
     large = max(env.scenario.arena_x_m, env.scenario.arena_y_m) > LARGE_ARENA_M
@@ -231,7 +234,7 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
         # What one depth frame and the action history can explain: obstacles seen lately, where they stand
         # (not how they move, except for fast walkers, who must be led), and keeping the way it turns.
         config = replace(config, fov_deg=env.camera.hfov_deg, use_velocity=fast, turn_consistency_weight=0.2,
-                         belief_spread_mps=belief_spread_mps)
+                         belief_spread_mps=belief_spread_mps, occlusion=occlusion, belief_coast_s=belief_coast_s)
     if safety_gap_m is not None:
         config = replace(config, safety_gap_m=safety_gap_m)
     if memory_s is not None:

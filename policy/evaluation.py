@@ -65,17 +65,20 @@ class TeacherController:
 
     def __init__(self, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
                  memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
-                 belief_spread_mps: float | None = None) -> None:
+                 belief_spread_mps: float | None = None, occlusion: bool = False, belief_coast_s: float = 0.0) -> None:
         self.env = None
         self.teacher = None
-        self.settings = (fov_aware, full_for_crossing, safety_gap_m, memory_s, search, search_spin_s, belief_spread_mps)
+        self.settings = {"fov_aware": fov_aware, "full_for_crossing": full_for_crossing, "safety_gap_m": safety_gap_m,
+                         "memory_s": memory_s, "search": search, "search_spin_s": search_spin_s,
+                         "belief_spread_mps": belief_spread_mps, "occlusion": occlusion, "belief_coast_s": belief_coast_s}
+        """`policy.distill.teacher_for`'s keyword arguments."""
         self.name = "teacher-fov" if fov_aware else "teacher"
 
     def bind(self, env) -> None:
         from policy.distill import teacher_for
 
         if env is not self.env:
-            self.env, self.teacher = env, teacher_for(env, *self.settings)
+            self.env, self.teacher = env, teacher_for(env, **self.settings)
 
     def reset(self) -> None:
         if self.teacher is not None:
@@ -85,20 +88,26 @@ class TeacherController:
         return self.teacher.act(self.env.privileged_state())
 
 
-TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s", "spin": "search_spin_s", "belief": "belief_spread_mps"}
+TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s", "spin": "search_spin_s", "belief": "belief_spread_mps",
+                   "coast": "belief_coast_s"}
 
 
 def parse_teacher_spec(spec: str) -> TeacherController:
-    """'teacher' or 'teacher-fov', optionally with ':gap=M,memory=S,crossing=full,search[=MODE],spin=S,belief=V'
-    (`sanav distill`'s --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search with
-    --teacher-search-mode, --teacher-belief; spin=S, how long spin_then_waypoint turns first, is for
-    evaluation only)."""
+    """'teacher' or 'teacher-fov', optionally with
+    ':gap=M,memory=S,crossing=full,search[=MODE],spin=S,belief=V,coast=S,occlusion=1' (`sanav distill`'s
+    --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search with --teacher-search-mode,
+    --teacher-belief). For evaluation only: spin=S, how long spin_then_waypoint turns first; occlusion=1, a
+    teacher-fov that sees only what is in the camera's line of sight; coast=S, a believing teacher's obstacles
+    out of view carried on by their last-seen velocity for up to S seconds."""
     kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {"fov_aware": kind == "teacher-fov"}
     for item in filter(None, options.split(",")):
         key, _, value = item.partition("=")
         if key == "crossing" and value == "full":
             kwargs["full_for_crossing"] = True
+            continue
+        if key == "occlusion" and value in ("", "1"):
+            kwargs["occlusion"] = True
             continue
         if key == "search" and (not value or value in (*SEARCH_MODES, "auto")):
             kwargs["search"] = value or True
@@ -109,7 +118,7 @@ def parse_teacher_spec(spec: str) -> TeacherController:
             number = float("nan")
         if key not in TEACHER_OPTIONS or not number > 0.0:
             raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0), crossing=full, "
-                             f"search[={'|'.join((*SEARCH_MODES, 'auto'))}], spin=S or belief=V (> 0)")
+                             f"search[={'|'.join((*SEARCH_MODES, 'auto'))}], spin=S, belief=V, coast=S (> 0) or occlusion=1")
         kwargs[TEACHER_OPTIONS[key]] = number
     return TeacherController(**kwargs)
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot.platform import CONTROL_PERIOD_S, FOOTPRINT_RADIUS_M, V_MAX_MPS, W_MAX_RADPS
+from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S, FOOTPRINT_RADIUS_M, V_MAX_MPS, W_MAX_RADPS
 from sim.layout import TARGET_BASE_RADIUS_M
 
 
@@ -43,7 +43,16 @@ class TeacherConfig:
     berth widened by this many m for every second since, instead of at its true place. The student's memory
     holds only where things were; a teacher that follows a walker after it left the view gives labels the
     student cannot explain, and one that forgets the spread steers as close past it as if it stood still."""
+    belief_coast_s: float = 0.0
+    """With `belief_spread_mps`: an obstacle out of view is planned where its last-seen velocity carries it from
+    where it was last seen, for at most this many seconds (then it stands): what a tracker of the camera's
+    frames could know. 0: standing where last seen."""
     view_range_m: float = 8.0
+    occlusion: bool = False
+    """With `fov_deg`: an obstacle counts as seen only where part of it is in the camera's line of sight, not
+    hidden behind nearer ones (discs in the horizontal plane, from the camera; the depth profile's band is at
+    the camera's height, where a nearer cylinder or walker covers whatever stands behind it). Without it the
+    teacher also knows what stood in the view behind others, which no depth frame shows."""
     turn_consistency_weight: float = 0.0
     """Penalty on turning differently from the robot's present yaw rate (per full range of w). Where two ways
     round score alike, the label then follows the way the robot already turns, which the student can read
@@ -90,6 +99,7 @@ class PrivilegedTeacher:
         """Forget which obstacles were seen (only matters with `fov_deg`)."""
         self._last_seen_s: np.ndarray | None = None
         self._seen_xy: np.ndarray | None = None
+        self._seen_vel: np.ndarray | None = None
         self._planned: np.ndarray | None = None
         """The mask `visible_obstacles` last gave: what the last `act` planned with."""
         self._clock_s = 0.0
@@ -102,6 +112,7 @@ class PrivilegedTeacher:
         if self._last_seen_s is None or len(self._last_seen_s) != n:
             self._last_seen_s = np.full(n, -np.inf)
             self._seen_xy = np.array(state["obstacle_xy"], dtype=float)
+            self._seen_vel = np.zeros_like(self._seen_xy)
             self._clock_s = 0.0
         x, y, yaw = state["robot_pose"]
         rel = state["obstacle_xy"] - np.array([x, y])
@@ -109,8 +120,11 @@ class PrivilegedTeacher:
         bearing = np.angle(np.exp(1j * (np.arctan2(rel[:, 1], rel[:, 0]) - yaw)))
         angular_radius = np.arctan2(self.obstacle_radius, np.maximum(dist, 1e-6))
         in_view = (np.abs(bearing) - angular_radius < np.radians(self.config.fov_deg) / 2) & (dist < self.config.view_range_m)
+        if self.config.occlusion:
+            in_view &= self._in_line_of_sight(state)
         self._last_seen_s[in_view] = self._clock_s
         self._seen_xy[in_view] = state["obstacle_xy"][in_view]
+        self._seen_vel[in_view] = state["obstacle_vel"][in_view]
         usable = self._clock_s - self._last_seen_s <= self.config.memory_s
         self._clock_s += CONTROL_PERIOD_S  # act() is called once per control tick
         self._planned = usable
@@ -125,12 +139,29 @@ class PrivilegedTeacher:
             return np.zeros(count, bool)
         return self._planned.copy()
 
+    def _in_line_of_sight(self, state: dict[str, np.ndarray], rays: int = 9) -> np.ndarray:
+        """Boolean mask of obstacles of which some part inside the FOV is not covered by a nearer one, seen from
+        the camera: each obstacle's angular extent sampled at `rays` bearings."""
+        x, y, yaw = state["robot_pose"]
+        camera = np.array([x + CAMERA_FORWARD_M * np.cos(yaw), y + CAMERA_FORWARD_M * np.sin(yaw)])
+        rel = np.asarray(state["obstacle_xy"], float) - camera
+        dist = np.linalg.norm(rel, axis=1)
+        bearing = np.angle(np.exp(1j * (np.arctan2(rel[:, 1], rel[:, 0]) - yaw)))
+        half = np.arcsin(np.clip(self.obstacle_radius / np.maximum(dist, self.obstacle_radius), 0.0, 1.0))
+        samples = bearing[:, None] + half[:, None] * np.linspace(-1.0, 1.0, rays)[None, :]  # (n, rays)
+        nearer = dist[None, :] < dist[:, None]  # [i, j]: j is nearer than i
+        covered = (np.abs(np.angle(np.exp(1j * (samples[:, :, None] - bearing[None, None, :]))))
+                   < half[None, None, :]) & nearer[:, None, :]
+        open_ray = ~covered.any(-1) & (np.abs(samples) < np.radians(self.config.fov_deg) / 2)
+        return open_ray.any(-1)
+
     def believed_obstacles(self, state: dict[str, np.ndarray], usable: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions, velocities and extra berth (m) to plan the `usable` obstacles with: the truth and no
-        extra, or, with `belief_spread_mps`, for those out of view where each was last seen, standing, with a
-        berth grown by the time since (the velocity of an obstacle out of view is unknown). Call it right
-        after `visible_obstacles` for the same tick, as `_score` does."""
+        extra, or, with `belief_spread_mps`, for those out of view where each was last seen, standing (or
+        carried on by its last-seen velocity for up to `belief_coast_s`), with a berth grown by the time since
+        (the velocity of an obstacle out of view is unknown). Call it right after `visible_obstacles` for the
+        same tick, as `_score` does."""
         xy, vel = state["obstacle_xy"][usable], state["obstacle_vel"][usable]
         spread = self.config.belief_spread_mps
         if self.config.fov_deg is None or spread is None:
@@ -138,7 +169,8 @@ class PrivilegedTeacher:
         # visible_obstacles has advanced the clock one tick past the sighting it just recorded.
         age_s = np.round(self._clock_s - CONTROL_PERIOD_S - self._last_seen_s[usable], 6)
         out_of_view = age_s > 0.0
-        return (np.where(out_of_view[:, None], self._seen_xy[usable], xy),
+        coasted = self._seen_xy[usable] + self._seen_vel[usable] * np.minimum(age_s, self.config.belief_coast_s)[:, None]
+        return (np.where(out_of_view[:, None], coasted, xy),
                 np.where(out_of_view[:, None], 0.0, vel), spread * age_s)
 
     def _rollout(self, pose: np.ndarray) -> np.ndarray:

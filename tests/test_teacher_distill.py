@@ -46,6 +46,22 @@ def test_fov_aware_teacher_ignores_what_the_camera_never_saw() -> None:
     np.testing.assert_allclose(fov.act(crossing), clear)
 
 
+def test_an_occlusion_aware_teacher_sees_only_what_is_in_the_cameras_line_of_sight() -> None:
+    # Three cylinders ahead: a near one, one straight behind it, one behind it but half a metre aside.
+    scene = state([[1.0, 0.0], [2.0, 0.0], [2.5, 0.5]], np.zeros((3, 2)))
+    knowing = PrivilegedTeacher(0.05, FAR_WALL, TeacherConfig(fov_deg=69.4))
+    seeing = PrivilegedTeacher(0.05, FAR_WALL, TeacherConfig(fov_deg=69.4, occlusion=True))
+    assert knowing.visible_obstacles(scene).tolist() == [True, True, True]
+    assert seeing.visible_obstacles(scene).tolist() == [True, False, True]
+    # Edged aside by less than its own radius it shows a sliver past the near one's edge, and is seen.
+    edged = state([[1.0, 0.0], [2.0, 0.09]], np.zeros((2, 2)))
+    seeing.reset()
+    assert seeing.visible_obstacles(edged).tolist() == [True, True]
+    # Walker-sized discs: a far one off the near one's centre line, but inside its wider shadow, stays hidden.
+    wide = PrivilegedTeacher(0.3, FAR_WALL, TeacherConfig(fov_deg=69.4, occlusion=True))
+    assert wide.visible_obstacles(state([[1.0, 0.0], [3.0, 0.2]], np.zeros((2, 2)))).tolist() == [True, False]
+
+
 def test_fov_aware_teacher_remembers_a_seen_obstacle_for_memory_s() -> None:
     config = TeacherConfig(fov_deg=69.4, memory_s=0.5)
     teacher = PrivilegedTeacher(RADIUS, FAR_WALL, config)
@@ -227,13 +243,19 @@ def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval
     controller = make_controller("teacher-fov:gap=0.2,memory=2.0,crossing=full")
     controller.bind(env)
     assert controller.teacher.config == teacher_for(env, True, True, 0.2, 2.0).config
-    assert make_controller("teacher").settings == (False, False, None, None, False, None, None)
-    assert make_controller("teacher-fov:search").settings == (True, False, None, None, True, None, None)
-    assert make_controller("teacher-fov:search=auto,spin=3").settings == (True, False, None, None, "auto", 3.0, None)
-    assert make_controller("teacher-fov:belief=0.2").settings == (True, False, None, None, False, None, 0.2)
+    plain = {"fov_aware": False, "full_for_crossing": False, "safety_gap_m": None, "memory_s": None,
+             "search": False, "search_spin_s": None, "belief_spread_mps": None, "occlusion": False,
+             "belief_coast_s": 0.0}
+    assert make_controller("teacher").settings == plain
+    assert make_controller("teacher-fov:search").settings == {**plain, "fov_aware": True, "search": True}
+    assert make_controller("teacher-fov:search=auto,spin=3").settings == {
+        **plain, "fov_aware": True, "search": "auto", "search_spin_s": 3.0}
+    assert make_controller("teacher-fov:belief=0.2").settings == {**plain, "fov_aware": True, "belief_spread_mps": 0.2}
+    assert make_controller("teacher-fov:occlusion=1").settings == {**plain, "fov_aware": True, "occlusion": True}
+    assert teacher_for(env, True, occlusion=True).config.occlusion
     assert teacher_for(env, True, belief_spread_mps=0.2).config.belief_spread_mps == 0.2
     for bad in ("teacher-fov:gap=0", "teacher-fov:memory=x", "teacher:speed=1", "teacher-fov:search=wander",
-                "teacher-fov:belief=-1"):
+                "teacher-fov:belief=-1", "teacher-fov:occlusion=2"):
         with pytest.raises(ValueError, match="teacher option"):
             parse_teacher_spec(bad)
     with pytest.raises(ValueError, match="teacher_gap_m"):
@@ -266,6 +288,22 @@ def test_a_belief_teacher_plans_an_obstacle_out_of_view_where_it_was_last_seen()
     clear = PrivilegedTeacher(RADIUS, FAR_WALL).act(state([], []))
     np.testing.assert_allclose(knowing.act(gone), clear)
     assert not np.allclose(believing.act(gone), clear)
+
+
+def test_a_coasting_belief_carries_an_obstacle_out_of_view_on_by_its_last_seen_velocity_then_stops_it() -> None:
+    coast_s = 0.3
+    coasting = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=69.4, belief_spread_mps=0.2,
+                                                                 belief_coast_s=coast_s))
+    coasting.visible_obstacles(state([[1.0, 0.0]], [[0.0, 0.5]]))  # seen walking left at 0.5 m/s
+    gone = state([[1.0, 2.0]], [[0.0, -0.3]])  # out of view, now walking back: the teacher cannot know that
+    for tick in range(1, 7):
+        usable = coasting.visible_obstacles(gone)
+        xy, vel, _berth = coasting.believed_obstacles(gone, usable)
+        np.testing.assert_allclose(xy, [[1.0, 0.5 * min(tick * CONTROL_PERIOD_S, coast_s)]], atol=1e-9)
+        np.testing.assert_allclose(vel, [[0.0, 0.0]])
+    from policy.evaluation import make_controller
+
+    assert make_controller("teacher-fov:belief=0.2,coast=0.5").settings["belief_coast_s"] == 0.5
 
 
 def test_a_wider_gap_keeps_the_teacher_further_from_a_standing_obstacle() -> None:
