@@ -96,6 +96,8 @@ class DistillConfig:
     """The egocentric memory also says how lately each direction was seen (`SanConfig.ego_recency`)."""
     ego_tracking: bool = False
     """The egocentric memory also carries tracked obstacles forward (`SanConfig.ego_tracking`)."""
+    ego_carve: bool = False
+    """The egocentric memory leaves out points a later frame saw through (`SanConfig.ego_carve`)."""
     target_memory: bool = False
     """The student also reads where the target was last seen (`sim.observation.TargetMemory`); with
     `init_from` a student without it is grown into one with it (implies the depth memory)."""
@@ -180,9 +182,10 @@ class DistillConfig:
             raise ValueError(f"ego_sectors must be >= 0, got {self.ego_sectors}")
         if not 1 <= self.ego_steps <= HISTORY_LEN:
             raise ValueError(f"ego_steps must be in 1..{HISTORY_LEN} (the history's length), got {self.ego_steps}")
-        if (self.ego_recency or self.ego_tracking or self.ego_steps != EGO_STEPS) and not self.ego_sectors:
-            raise ValueError("ego_steps, ego_recency and ego_tracking shape the egocentric memory: they need "
-                             "ego_sectors (--ego-memory)")
+        shaped = self.ego_recency or self.ego_tracking or self.ego_carve or self.ego_steps != EGO_STEPS
+        if shaped and not self.ego_sectors:
+            raise ValueError("ego_steps, ego_recency, ego_tracking and ego_carve shape the egocentric memory: they "
+                             "need ego_sectors (--ego-memory)")
         if self.teacher_search_mode not in (*SEARCH_MODES, "auto"):
             raise ValueError(f"teacher_search_mode {self.teacher_search_mode!r}: expected one of "
                              f"{', '.join((*SEARCH_MODES, 'auto'))}")
@@ -248,15 +251,16 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
 
 
 def grow_depth_memory(agent, ego_sectors: int = 0, target_memory: bool = False, ego_steps: int | None = None,
-                      ego_recency: bool | None = None, ego_tracking: bool | None = None):
+                      ego_recency: bool | None = None, ego_tracking: bool | None = None,
+                      ego_carve: bool | None = None):
     """A copy of a san-td3 `agent` whose SAN also reads depth profiles, acting exactly as `agent` does.
 
     Every weight is copied; the SAN's profile embedding starts at zero, so the new inputs start with no
     effect and distillation teaches them what to mean (`profile_lr_scale` times faster than the rest). With
     `ego_sectors` the SAN also gets the egocentric memory's branch (`policy.ego_memory`), its output layer at
     zero for the same reason; with `target_memory` the target memory's branch, likewise. A student that has
-    the profiles already gets only what it lacks. `ego_steps`, `ego_recency` and `ego_tracking` shape a new
-    egocentric memory (None: the SAN's own settings).
+    the profiles already gets only what it lacks. `ego_steps`, `ego_recency`, `ego_tracking` and `ego_carve`
+    shape a new egocentric memory (None: the SAN's own settings).
     """
     from policy.checkpoint import build_agent
 
@@ -265,7 +269,8 @@ def grow_depth_memory(agent, ego_sectors: int = 0, target_memory: bool = False, 
     network = dict(config["network"])
     network["san"] = {**network["san"], "depth_bins": PROFILE_BINS, "ego_sectors": ego_sectors,
                       "target_memory": target_memory or network["san"].get("target_memory", False)}
-    for name, value in (("ego_steps", ego_steps), ("ego_recency", ego_recency), ("ego_tracking", ego_tracking)):
+    for name, value in (("ego_steps", ego_steps), ("ego_recency", ego_recency), ("ego_tracking", ego_tracking),
+                        ("ego_carve", ego_carve)):
         if value is not None:
             network["san"][name] = value
     config["network"] = network
@@ -532,7 +537,7 @@ class Distiller:
                                  "an actor's head is not regrown")
             san_config = self.agent.encoder.san.config
             if config.ego_sectors and san_config.ego_sectors:
-                for name in ("ego_steps", "ego_recency", "ego_tracking"):
+                for name in ("ego_steps", "ego_recency", "ego_tracking", "ego_carve"):
                     if getattr(config, name) != getattr(san_config, name):
                         raise ValueError(f"{name}: the student of {config.init_from} has {getattr(san_config, name)}, "
                                          f"asked for {getattr(config, name)}; an egocentric memory is not reshaped")
@@ -540,8 +545,8 @@ class Distiller:
                     or (config.target_memory and not san_config.target_memory)):
                 before = {name for name, _ in self.agent.encoder.named_parameters()}
                 # Without --ego-memory, a student's own egocentric memory keeps its shape (None: unchanged).
-                ego_shape = ((config.ego_steps, config.ego_recency, config.ego_tracking) if config.ego_sectors
-                             else (None, None, None))
+                ego_shape = ((config.ego_steps, config.ego_recency, config.ego_tracking, config.ego_carve)
+                             if config.ego_sectors else (None, None, None, None))
                 self.agent = grow_depth_memory(self.agent, max(config.ego_sectors, san_config.ego_sectors),
                                                config.target_memory, *ego_shape)
                 grown = {name for name, _ in self.agent.encoder.named_parameters()} - before
@@ -550,7 +555,8 @@ class Distiller:
                                        depth_memory=config.depth_memory or config.ego_sectors > 0
                                        or config.target_memory,
                                        ego_sectors=config.ego_sectors, ego_steps=config.ego_steps,
-                                       ego_recency=config.ego_recency, ego_tracking=config.ego_tracking)
+                                       ego_recency=config.ego_recency, ego_tracking=config.ego_tracking,
+                                       ego_carve=config.ego_carve)
             self.agent = make_agent(train_config, first.spec_obs, action_grid=self._teacher_grid()
                                     if config.grid_actions else (0, 0), grid_without_stop=config.grid_without_stop)
             if config.target_memory:  # grown on at zero, as the staged runs grew it

@@ -123,6 +123,60 @@ def remembered_points(
     return x, y, z, seen
 
 
+def seen_through(
+    depth_history: torch.Tensor,
+    action_history: torch.Tensor,
+    valid: torch.Tensor,
+    steps: int = EGO_STEPS,
+    image_width: int = 80,
+    hfov_deg: float | None = None,
+    margin_m: float = 0.15,
+    period_s: float = CONTROL_PERIOD_S,
+    accel: AccelerationLimits | None = None,
+) -> torch.Tensor:
+    """(B, steps, bins) 1 where a remembered profile point was seen through by a later frame, else 0.
+
+    A point stands where its obstacle was when the camera saw it. When a later frame looks along the point's
+    bearing and reads a range beyond it (by `margin_m`; nothing within 3 m counts as 3 m), the place is
+    empty now: its obstacle moved on. Without this, a walker the camera follows leaves a trail of its past
+    places in the memory, a wall where there is none. Each point is put into each later frame's camera by
+    the same dead reckoning as `remembered_points`, and into the profile sector its bearing falls in."""
+    _batch, _length, bins = depth_history.shape
+    hfov = math.radians(hfov_deg if hfov_deg is not None else D435Config().hfov_deg)
+    focal = (image_width / 2.0) / math.tan(hfov / 2.0)
+    columns = image_width // bins
+    tan_bearing = sector_bearings(bins, image_width, hfov_deg).to(depth_history.device, depth_history.dtype)
+    theta, pos_x, pos_y = frame_poses(action_history, valid, period_s, accel)
+    theta, pos_x, pos_y = theta[:, -steps:], pos_x[:, -steps:], pos_y[:, -steps:]
+    near = depth_history[:, -steps:]
+    live = valid[:, -steps:]
+    z = PROFILE_MAX_M * (1.0 - near)
+    local_x, local_y = CAMERA_FORWARD_M + z, z * tan_bearing
+    cos_k, sin_k = torch.cos(theta)[..., None], torch.sin(theta)[..., None]
+    world_x = pos_x[..., None] + cos_k * local_x - sin_k * local_y  # (B, K, P): frame k's points
+    world_y = pos_y[..., None] + sin_k * local_x + cos_k * local_y
+    # Every point (k, p) in every frame j's camera: (B, K, P, J).
+    dx = world_x[..., None] - pos_x[:, None, None, :]
+    dy = world_y[..., None] - pos_y[:, None, None, :]
+    cos_j, sin_j = torch.cos(theta)[:, None, None, :], torch.sin(theta)[:, None, None, :]
+    ahead = cos_j * dx + sin_j * dy - CAMERA_FORWARD_M
+    left = -sin_j * dx + cos_j * dy
+    column = image_width / 2.0 - focal * left / ahead.clamp_min(1e-3)
+    # A point is known to within its sector's width, so it may lie in either sector within half a width of
+    # its bearing: both must read beyond it (else an obstacle's edge is taken for the background past it).
+    first = torch.floor((column - columns / 2.0) / columns)
+    second = torch.floor((column + columns / 2.0) / columns)
+    in_view = (ahead > 0.05) & (first >= 0) & (second < bins)
+    sectors = torch.arange(bins, dtype=z.dtype, device=z.device)
+    either = ((first[..., None] == sectors) | (second[..., None] == sectors)).to(z.dtype)
+    # The nearer of the two ranges frame j read there (one-hot over the sectors, no gather).
+    read = PROFILE_MAX_M - (either * (PROFILE_MAX_M - z[:, None, None])).amax(-1)  # (B, K, P, J)
+    steps_idx = torch.arange(near.shape[1], device=z.device)
+    later = (steps_idx[None, :] > steps_idx[:, None]).to(z.dtype)  # [k, j]: frame j after frame k
+    through = in_view.to(z.dtype) * (read > ahead + margin_m).to(z.dtype) * later[None, :, None, :] * live[:, None, None, :]
+    return through.amax(dim=-1)
+
+
 def egocentric_memory(
     depth_history: torch.Tensor,
     action_history: torch.Tensor,
@@ -134,6 +188,7 @@ def egocentric_memory(
     recency: bool = False,
     mirrored: bool = False,
     tracking: bool = False,
+    carve: bool = False,
 ) -> torch.Tensor:
     """(B, T, P) nearness profiles, (B, T, 2) raw [v, w] actions, (B, T) 0/1 mask -> (B, sectors) nearness.
 
@@ -149,6 +204,9 @@ def egocentric_memory(
     that keep their course and wrong for the small arenas' Brownian cylinders, whose velocity is a random
     walk that forgets itself within half a second; the network learns which to trust.
 
+    With `carve`, points a later frame saw through (`seen_through`: their obstacle has moved on) are left
+    out of both maps, so a walker the camera followed is where it was seen last, not a trail.
+
     `mirrored` rebuilds the map the shipped policy was trained on, which put each profile sector on the wrong
     side of the optical axis (a sign slip: image column 0 is on the left, and it was placed on the right);
     only so that policy acts as it was trained. A new map is never mirrored.
@@ -161,6 +219,11 @@ def egocentric_memory(
     batch, _length, bins = depth_history.shape
     x, y, z, seen = remembered_points(depth_history, action_history, valid, steps, tan_bearing, period_s,
                                       mirrored, AccelerationLimits() if tracking else None)
+    if carve:
+        if mirrored:
+            raise ValueError("carve needs the map the right way round: a mirrored map's points are not where seen")
+        seen = seen * (1.0 - seen_through(depth_history, action_history, valid, steps, period_s=period_s,
+                                          accel=AccelerationLimits() if tracking else None))
     nearest, nearness, member = _sector_map(x.reshape(batch, -1), y.reshape(batch, -1), seen.reshape(batch, -1),
                                             sectors)
     if tracking:

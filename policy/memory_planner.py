@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from policy.ego_memory import EGO_STEPS, remembered_points, sector_bearings, sector_width_rad
+from policy.ego_memory import EGO_STEPS, remembered_points, sector_bearings, sector_width_rad, seen_through
 from policy.obstacle_tracker import track_forward
 from policy.teacher import PrivilegedTeacher, TeacherConfig
 from robot.platform import CONTROL_PERIOD_S, AccelerationLimits
@@ -40,11 +40,12 @@ FAR_WALL = np.array([[100.0, 100.0, 101.0, 101.0, 0.5]])
 """The planner's only wall box, out of reach: the walls it plans round are the ones in the memory."""
 
 
-def memory_obstacles(obs: dict[str, np.ndarray], steps: int = EGO_STEPS, track: bool = False
+def memory_obstacles(obs: dict[str, np.ndarray], steps: int = EGO_STEPS, track: bool = False, carve: bool = False
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One observation -> the remembered profile points in the present robot frame (N, 2), the seconds
     since each was seen (N,) and the velocity each is given (N, 2): zero, or with `track` its blob's tracked
-    velocity, the point then carried forward by it to where it should be now."""
+    velocity, the point then carried forward by it to where it should be now. With `carve`, points a later
+    frame saw through are left out (`policy.ego_memory.seen_through`)."""
     depth_history = torch.as_tensor(obs["depth_history"], dtype=torch.float32)[None]
     action_history = torch.as_tensor(obs["action_history"], dtype=torch.float32)[None]
     valid = torch.as_tensor(obs["history_mask"] > 0.5, dtype=torch.float32)[None]
@@ -53,6 +54,9 @@ def memory_obstacles(obs: dict[str, np.ndarray], steps: int = EGO_STEPS, track: 
     # student's tracking map does): without them a static cylinder seems to move while the robot speeds up.
     x, y, z, seen = remembered_points(depth_history, action_history, valid, steps, sector_bearings(bins),
                                       accel=AccelerationLimits() if track else None)
+    if carve:
+        seen = seen * (1.0 - seen_through(depth_history, action_history, valid, steps,
+                                          accel=AccelerationLimits() if track else None))
     velocity = torch.zeros(*x.shape, 2)
     if track:
         x, y, velocity = track_forward(x, y, z, seen, CONTROL_PERIOD_S, sector_width_rad(bins))
@@ -76,12 +80,12 @@ class MemoryPlannerController:
     """The Controller behind `teacher-memory`: reads the observation's histories and the env's target."""
 
     def __init__(self, safety_gap_m: float = SAFETY_GAP_M, steps: int = EGO_STEPS, spread_mps: float = SPREAD_MPS,
-                 track: bool = False, predict: bool = False) -> None:
+                 track: bool = False, predict: bool = False, carve: bool = False) -> None:
         if not 1 <= steps <= HISTORY_LEN:
             raise ValueError(f"steps {steps}: 1 to the {HISTORY_LEN} frames of the history")
         if predict and not track:
             raise ValueError("predict=1 plans with the tracked velocities: it needs track=1")
-        self.steps, self.spread, self.track, self.predict = steps, spread_mps, track, predict
+        self.steps, self.spread, self.track, self.predict, self.carve = steps, spread_mps, track, predict, carve
         self.planner = _MemoryTeacher(0.0, FAR_WALL, TeacherConfig(safety_gap_m=safety_gap_m))
         self.env = None
         self.name = "teacher-memory"
@@ -95,7 +99,7 @@ class MemoryPlannerController:
     def plan_state(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
         """The planner's state: the memory's points in the world frame, the true pose and target."""
         truth = self.env.privileged_state()
-        points, age, velocity = memory_obstacles(obs, self.steps, self.track)
+        points, age, velocity = memory_obstacles(obs, self.steps, self.track, self.carve)
         x, y, yaw = truth["robot_pose"]
         robot_to_world = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
         world = np.array([x, y]) + points @ robot_to_world.T
@@ -110,13 +114,13 @@ class MemoryPlannerController:
 
 
 MEMORY_OPTIONS = {"gap": "safety_gap_m", "steps": "steps", "spread": "spread_mps", "track": "track",
-                  "predict": "predict"}
-FLAGS = ("track", "predict")
+                  "predict": "predict", "carve": "carve"}
+FLAGS = ("track", "predict", "carve")
 
 
 def parse_memory_planner_spec(spec: str) -> MemoryPlannerController:
-    """'teacher-memory', optionally with ':gap=M,steps=N,spread=V,track=T,predict=P' (gap > 0, N frames 1-20,
-    V >= 0, T and P 0 or 1)."""
+    """'teacher-memory', optionally with ':gap=M,steps=N,spread=V,track=T,predict=P,carve=C' (gap > 0, N frames
+    1-20, V >= 0, T, P and C 0 or 1)."""
     _kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {}
     for item in filter(None, options.split(",")):
@@ -132,6 +136,6 @@ def parse_memory_planner_spec(spec: str) -> MemoryPlannerController:
             ok = ok and number in (0.0, 1.0)
         if not ok:
             raise ValueError(f"teacher-memory option {item!r}: expected gap=M (> 0), steps=N (1-{HISTORY_LEN}), "
-                             "spread=V (>= 0), track=0|1 or predict=0|1")
+                             "spread=V (>= 0), track=0|1, predict=0|1 or carve=0|1")
         kwargs[MEMORY_OPTIONS[key]] = int(number) if key == "steps" else bool(number) if key in FLAGS else number
     return MemoryPlannerController(**kwargs)

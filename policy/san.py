@@ -71,6 +71,9 @@ class SanConfig:
     ego_tracking: bool = False
     """The egocentric memory also carries each remembered obstacle forward by its tracked velocity
     (`egocentric_memory(tracking=True)`: a second map)."""
+    ego_carve: bool = False
+    """Points of the egocentric memory that a later frame saw through are left out (`egocentric_memory(carve=
+    True)`): a walker's past places are not a wall."""
     ego_mirrored: bool = False
     """The shipped policy's egocentric map, with the sectors on the wrong side of the axis
     (`egocentric_memory(mirrored=True)`); a saved SAN with an egocentric memory and no such setting has it
@@ -181,7 +184,8 @@ class SelfAttentionNetwork(nn.Module):
         if self.ego_embed is not None:
             ego = egocentric_memory(depth_history, action_history, valid, self.config.ego_sectors,
                                     self.config.ego_steps, self.ego_tan_bearing, recency=self.config.ego_recency,
-                                    mirrored=self.config.ego_mirrored, tracking=self.config.ego_tracking)
+                                    mirrored=self.config.ego_mirrored, tracking=self.config.ego_tracking,
+                                    carve=self.config.ego_carve)
             features = features + self.ego_out(self.ego_embed(ego))
         if self.memory_embed is not None:
             if target_memory is None:

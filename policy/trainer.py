@@ -81,6 +81,8 @@ class TrainConfig:
     """The egocentric memory also says how lately each direction was seen (`SanConfig.ego_recency`)."""
     ego_tracking: bool = False
     """The egocentric memory also carries tracked obstacles forward (`SanConfig.ego_tracking`)."""
+    ego_carve: bool = False
+    """The egocentric memory leaves out points a later frame saw through (`SanConfig.ego_carve`)."""
     target_memory: bool = False
     """san-td3 / dqn-san: the SAN also reads the target memory (`sim.observation.TargetMemory`, ours; implies
     depth_memory), as the shipped policy does, so a TOML can fine-tune it."""
@@ -136,7 +138,7 @@ def make_agent(config: TrainConfig, spec, action_grid: tuple[int, int] = (0, 0),
     memory = config.depth_memory or config.ego_sectors > 0 or config.target_memory
     san = SanConfig(history_len=spec.history_len, depth_bins=PROFILE_BINS if memory else 0,
                     ego_sectors=config.ego_sectors, ego_steps=config.ego_steps, ego_recency=config.ego_recency,
-                    ego_tracking=config.ego_tracking, target_memory=config.target_memory)
+                    ego_tracking=config.ego_tracking, ego_carve=config.ego_carve, target_memory=config.target_memory)
     network = NetworkConfig.from_spec(spec, use_san=config.algo != "td3", cnn=config.cnn, san=san,
                                       action_grid=action_grid, grid_without_stop=grid_without_stop)
     base = {"network": dataclasses.asdict(network), "gamma": config.gamma, "n_step": config.n_step, "seed": config.seed}

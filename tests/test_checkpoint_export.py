@@ -168,3 +168,16 @@ def test_a_tracking_map_student_exports_and_agrees_with_torch(tmp_path):
     path = tmp_path / "tracking.pt"
     save_policy(path, "san-td3", agent)
     assert compare_with_torch(path, export_onnx(path, tmp_path / "tracking.onnx")) < 1e-4
+
+
+def test_a_carved_map_student_exports_and_agrees_with_torch(tmp_path):
+    torch.set_num_threads(1)
+    agent = make_agent(TrainConfig(algo="san-td3", seed=8, ego_sectors=36, ego_steps=10, ego_carve=True),
+                       ObservationSpec())
+    assert agent.encoder.san.config.ego_carve
+    with torch.no_grad():  # make the branch count, so a wrong carving in the graph would show
+        agent.encoder.san.ego_out.weight.normal_(0.0, 0.5)
+    path = tmp_path / "carved.pt"
+    save_policy(path, "san-td3", agent)
+    assert load_agent(path)[1].encoder.san.config.ego_carve, "the setting travels with the checkpoint"
+    assert compare_with_torch(path, export_onnx(path, tmp_path / "carved.onnx")) < 1e-4

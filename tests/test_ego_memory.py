@@ -158,3 +158,55 @@ def test_an_obstacle_beside_the_axis_is_mapped_on_its_own_side(seed: int) -> Non
     surface = _nearness(float(distance[index]) - radius)
     assert float(egocentric_memory(*histories)[0, sector]) == pytest.approx(surface, abs=0.05)
     assert float(egocentric_memory(*histories, mirrored=True)[0, sector]) < surface - 0.1
+
+
+def test_a_place_a_later_frame_saw_through_is_carved_and_a_standing_or_hidden_one_is_not() -> None:
+    from policy.ego_memory import seen_through
+
+    profiles, actions, valid = _histories()
+    standing, walker, hidden = 3, CENTRE_LEFT, 12
+    profiles[0, :, standing] = _nearness(1.0)  # there in every frame
+    profiles[0, -15, walker] = _nearness(1.5)  # seen once, then the camera reads past it: 3 m and more
+    profiles[0, -15, hidden] = _nearness(2.0)  # seen once, then something nearer stands in front of it
+    profiles[0, -14:, hidden] = _nearness(1.0)
+    carved = seen_through(profiles, actions, valid, steps=15)[0]
+    assert carved[0, walker] == 1.0
+    assert carved[0, standing] == 0.0 and carved[:, standing].sum() == 0.0
+    assert carved[0, hidden] == 0.0, "a nearer reading says nothing of what stands behind it"
+    assert carved[-1].sum() == 0.0, "the present frame has no later frame to contradict it"
+
+
+def test_carving_a_driving_robots_memory_follows_its_dead_reckoning() -> None:
+    from policy.ego_memory import seen_through
+
+    # A cylinder 2 m straight ahead while the robot drives 0.4 m towards it over 15 frames: each frame reads it
+    # nearer by what the robot drove, which confirms it. Had the last frame read 2 m again, its old range, the
+    # camera would have seen past where it stood.
+    profiles, actions, valid = _histories()
+    actions[0, :, 0] = 0.4 / (14 * CONTROL_PERIOD_S)
+    for k in range(15):
+        profiles[0, T - 15 + k, CENTRE_LEFT] = _nearness(2.0 - 0.4 * k / 14)
+    assert seen_through(profiles, actions, valid, steps=15)[0, :, CENTRE_LEFT].sum() == 0.0
+    profiles[0, -1, CENTRE_LEFT] = _nearness(2.0)
+    assert seen_through(profiles, actions, valid, steps=15)[0, 0, CENTRE_LEFT] == 1.0
+
+
+def test_a_carved_map_forgets_a_walkers_old_places_and_keeps_a_standing_obstacle() -> None:
+    profiles, actions, valid = _histories()
+    profiles[0, :, 3] = _nearness(1.0)  # standing, in every frame
+    for k in range(6):  # a walker the camera followed across three sectors, then nothing there within 3 m
+        profiles[0, T - 15 + k, 12 - k // 2] = _nearness(0.8)
+    plain = egocentric_memory(profiles, actions, valid)[0]
+    carved = egocentric_memory(profiles, actions, valid, carve=True)[0]
+    standing = egocentric_memory(_only(profiles, [3]), actions, valid)[0] > 0
+    trail = (egocentric_memory(_only(profiles, [10, 11, 12]), actions, valid)[0] > 0) & ~standing
+    assert torch.equal(carved[standing], plain[standing])
+    assert float(plain[trail].max()) > 0.0 and float(carved[trail].max()) == 0.0, "later frames read past it"
+    with pytest.raises(ValueError, match="mirrored"):
+        egocentric_memory(profiles, actions, valid, carve=True, mirrored=True)
+
+
+def _only(profiles: torch.Tensor, sectors: list[int]) -> torch.Tensor:
+    kept = torch.zeros_like(profiles)
+    kept[..., sectors] = profiles[..., sectors]
+    return kept

@@ -118,6 +118,18 @@ def test_a_student_with_a_longer_recency_map_trains_and_its_continuation_keeps_t
         Distiller(dataclasses.replace(again, ego_recency=False), tmp_path / "c")
 
 
+def test_a_student_with_a_carved_map_trains_and_its_continuation_keeps_the_carving(tmp_path) -> None:
+    config = DistillConfig(scenarios=("dynamic4",), rounds=1, steps_per_round=60, updates_per_round=2,
+                           batch_size=16, capacity=1000, eval_episodes=1, eval_scenario="dynamic4",
+                           num_threads=1, ego_sectors=36, ego_steps=10, ego_carve=True, depth_memory=True)
+    Distiller(config, tmp_path / "a").run()
+    _algo, student = load_agent(tmp_path / "a" / "policy.pt")
+    assert (student.encoder.san.config.ego_steps, student.encoder.san.config.ego_carve) == (10, True)
+    again = dataclasses.replace(config, init_from=str(tmp_path / "a" / "policy.pt"), ego_carve=False)
+    with pytest.raises(ValueError, match="ego_carve: the student of .* has True, asked for False"):
+        Distiller(again, tmp_path / "b")
+
+
 def test_fov_aware_teacher_can_keep_full_information_where_obstacles_cross() -> None:
     from policy.distill import teacher_for
     from sim.env import CrowdNavEnv
@@ -326,6 +338,7 @@ def test_a_wider_gap_keeps_the_teacher_further_from_a_standing_obstacle() -> Non
     (["distill", "--teacher-belief", "0"], "teacher_belief_mps"),
     (["distill", "--ego-memory", "--ego-steps", "21"], "ego_steps must be in 1..20"),
     (["distill", "--ego-recency"], "they need ego_sectors"),
+    (["distill", "--ego-carve"], "they need ego_sectors"),
     (["eval", "--policy", "teacher-fov:gap=-1", "--episodes", "1"], "teacher option"),
 ])
 def test_bad_teacher_settings_are_refused_with_a_message(tmp_path, argv, message) -> None:
