@@ -173,7 +173,8 @@ def seen_through(
     read = PROFILE_MAX_M - (either * (PROFILE_MAX_M - z[:, None, None])).amax(-1)  # (B, K, P, J)
     steps_idx = torch.arange(near.shape[1], device=z.device)
     later = (steps_idx[None, :] > steps_idx[:, None]).to(z.dtype)  # [k, j]: frame j after frame k
-    through = in_view.to(z.dtype) * (read > ahead + margin_m).to(z.dtype) * later[None, :, None, :] * live[:, None, None, :]
+    past = (in_view & (read > ahead + margin_m)).to(z.dtype)
+    through = past * later[None, :, None, :] * live[:, None, None, :]
     return through.amax(dim=-1)
 
 

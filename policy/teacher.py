@@ -169,7 +169,8 @@ class PrivilegedTeacher:
         # visible_obstacles has advanced the clock one tick past the sighting it just recorded.
         age_s = np.round(self._clock_s - CONTROL_PERIOD_S - self._last_seen_s[usable], 6)
         out_of_view = age_s > 0.0
-        coasted = self._seen_xy[usable] + self._seen_vel[usable] * np.minimum(age_s, self.config.belief_coast_s)[:, None]
+        coast_s = np.minimum(age_s, self.config.belief_coast_s)[:, None]
+        coasted = self._seen_xy[usable] + self._seen_vel[usable] * coast_s
         return (np.where(out_of_view[:, None], coasted, xy),
                 np.where(out_of_view[:, None], 0.0, vel), spread * age_s)
 
