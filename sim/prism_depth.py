@@ -355,8 +355,10 @@ def render_depth(
         _box_entries(
             scene, cam_xy, dirs, t_in[n_cyl:], miss[n_cyl:], None if t_out is None else t_out[n_cyl:]
         )
-    if see_caps:
-        np.maximum(t_in, _TINY, out=t_in)  # a camera standing over a low prism sees its top from t = 0
+    # A camera standing over a low prism sees its top from t = 0; one inside a prism's footprint (a walker or a
+    # wall pushed into the lens, which only a collision that has already ended the episode allows) has it
+    # at 0 in every column it enters, instead of at a negative entry that breaks the painting's runs.
+    np.maximum(t_in, _TINY, out=t_in)
     miss |= t_in > max_range
     t_in[miss] = _INF
 

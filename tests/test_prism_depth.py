@@ -232,6 +232,25 @@ def test_no_nan_under_degenerate_views():
             assert_matches_reference(low, reference, cam, yaw)
 
 
+def test_a_camera_inside_a_prism_sees_it_at_zero_and_does_not_fail():
+    # A walker that steps into the robot in the last control period of a collision can enclose the camera,
+    # and the env still renders that terminal frame (it once raised inside a PPO rollout).
+    scene = PrismScene(
+        cyl_xy=[(0.0, 0.0), (1.0, 0.3), (-1.0, -1.0)], cyl_radius=[0.2, 0.05, 0.3], cyl_height=[1.7, 0.24, 0.1],
+        cyl_label=[PEDESTRIAN, OBSTACLE, OBSTACLE], box_min=[(2.0, -1.0)], box_max=[(3.0, 1.0)],
+        box_height=[1.0], box_label=[WALL], floor_label=FLOOR,
+    )  # fmt: skip
+    inside = {(0.1, 0.0, 0.2): PEDESTRIAN, (2.5, 0.0, 0.2): WALL, (-1.1, -1.0, 0.2): OBSTACLE}
+    for cam, enclosing in inside.items():
+        for yaw in (0.0, 1.0, 3.0):
+            frame = render_depth(scene, np.array(cam), yaw, TRAIN, MAX_RANGE, with_index=True)
+            assert frame.depth.shape == (TRAIN.height, TRAIN.width) and not np.isnan(frame.depth).any()
+            if enclosing != OBSTACLE:  # inside a tall prism: it fills the view, at no range
+                assert np.all(frame.label == enclosing) and np.all(frame.depth == 0.0)
+            else:  # over a low cylinder's top, not inside the prism: as MuJoCo renders it
+                assert_matches_reference(scene, MujocoReference(scene), np.array(cam), yaw)
+
+
 def test_uneven_ray_grid_uses_the_given_rays():
     rng = np.random.default_rng(3)
     scene = random_scene(rng)
