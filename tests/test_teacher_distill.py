@@ -103,12 +103,17 @@ def test_distill_round_writes_a_policy_that_init_from_resumes(tmp_path, fov_awar
         assert resumed.train(2) > 0.0
 
 
+def _one_round_ego_student(run_dir, scenario: str, **ego_shape) -> tuple[DistillConfig, object]:
+    """A one-round distillation of a student with an egocentric memory of `ego_shape`, and its student."""
+    config = DistillConfig(scenarios=(scenario,), rounds=1, steps_per_round=60, updates_per_round=2,
+                           batch_size=16, capacity=1000, eval_episodes=1, eval_scenario=scenario,
+                           num_threads=1, ego_sectors=36, depth_memory=True, **ego_shape)
+    Distiller(config, run_dir).run()
+    return config, load_agent(run_dir / "policy.pt")[1]
+
+
 def test_a_student_with_a_longer_recency_map_trains_and_its_continuation_keeps_the_map(tmp_path) -> None:
-    config = DistillConfig(scenarios=("static4",), rounds=1, steps_per_round=60, updates_per_round=2,
-                           batch_size=16, capacity=1000, eval_episodes=1, eval_scenario="static4",
-                           num_threads=1, ego_sectors=36, ego_steps=20, ego_recency=True, depth_memory=True)
-    Distiller(config, tmp_path / "a").run()
-    _algo, student = load_agent(tmp_path / "a" / "policy.pt")
+    config, student = _one_round_ego_student(tmp_path / "a", "static4", ego_steps=20, ego_recency=True)
     san = student.encoder.san.config
     assert (san.ego_steps, san.ego_recency, san.ego_mirrored) == (20, True, False)
     assert student.encoder.san.ego_embed[0].in_features == 72, "nearness and recency, 36 directions each"
@@ -119,11 +124,7 @@ def test_a_student_with_a_longer_recency_map_trains_and_its_continuation_keeps_t
 
 
 def test_a_student_with_a_carved_map_trains_and_its_continuation_keeps_the_carving(tmp_path) -> None:
-    config = DistillConfig(scenarios=("dynamic4",), rounds=1, steps_per_round=60, updates_per_round=2,
-                           batch_size=16, capacity=1000, eval_episodes=1, eval_scenario="dynamic4",
-                           num_threads=1, ego_sectors=36, ego_steps=10, ego_carve=True, depth_memory=True)
-    Distiller(config, tmp_path / "a").run()
-    _algo, student = load_agent(tmp_path / "a" / "policy.pt")
+    config, student = _one_round_ego_student(tmp_path / "a", "dynamic4", ego_steps=10, ego_carve=True)
     assert (student.encoder.san.config.ego_steps, student.encoder.san.config.ego_carve) == (10, True)
     again = dataclasses.replace(config, init_from=str(tmp_path / "a" / "policy.pt"), ego_carve=False)
     with pytest.raises(ValueError, match="ego_carve: the student of .* has True, asked for False"):
