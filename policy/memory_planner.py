@@ -1,6 +1,6 @@
 """The teacher's planner on the robot's own depth memory: what one reading of that memory makes of it (ours).
 
-`sanav eval --policy teacher-memory[:gap=M,steps=N,spread=V,track=1,predict=1]`. The privileged teacher
+`sanav eval --policy teacher-memory[:gap=M,steps=N,spread=V,track=1,predict=1,carve=1]`. The privileged teacher
 plans round the true obstacles; the student has only its depth memory, the horizon-line profile of its
 last frames carried into the present frame by dead reckoning (`policy.ego_memory.remembered_points`). This
 planner is the teacher with those points as its obstacles, each point's berth grown by `spread` m for
@@ -13,7 +13,8 @@ since in crossing8 the shipped student gets twice its success rate out of the sa
 With `track=1` each point is first carried forward by the velocity the profile tracker gives its blob
 (`policy.obstacle_tracker`), to where it should be now, as the second map of `sanav distill
 --ego-tracking` holds it. With `predict=1` as well, the planner also takes each point to move on at that
-velocity over its look-ahead, as the privileged teacher does with the true velocities.
+velocity over its look-ahead, as the privileged teacher does with the true velocities. With `carve=1` the
+points a later frame saw through are left out (`policy.ego_memory.seen_through`).
 """
 
 from __future__ import annotations

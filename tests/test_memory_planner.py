@@ -42,13 +42,13 @@ def test_the_memory_planner_reaches_the_target_and_plans_without_the_targets_bas
 
 
 def test_its_options_are_read_and_bad_ones_refused(tmp_path) -> None:
-    planner = parse_memory_planner_spec("teacher-memory:gap=0.25,steps=20,spread=0,track=1,predict=1")
+    planner = parse_memory_planner_spec("teacher-memory:gap=0.25,steps=20,spread=0,track=1,predict=1,carve=1")
     assert (planner.steps, planner.spread, planner.planner.config.safety_gap_m) == (20, 0.0, 0.25)
-    assert planner.track and planner.predict
+    assert planner.track and planner.predict and planner.carve
     plain = parse_memory_planner_spec("teacher-memory")
-    assert not plain.track and not plain.predict
+    assert not plain.track and not plain.predict and not plain.carve
     for bad in ("teacher-memory:steps=0", "teacher-memory:steps=2.5", "teacher-memory:gap=0", "teacher-memory:fov=1",
-                "teacher-memory:track=2", "teacher-memory:predict=1"):
+                "teacher-memory:track=2", "teacher-memory:predict=1", "teacher-memory:carve=0.5"):
         with pytest.raises(ValueError):
             parse_memory_planner_spec(bad)
     proc = subprocess.run([sys.executable, "-m", "robot.cli", "eval", "--policy", "teacher-memory:steps=30",
@@ -82,3 +82,26 @@ def test_a_tracking_memory_plans_the_walkers_it_saw_as_moving_the_way_they_walk(
     # The blob tracker on 16 sectors is noisy (a blob pairs with a neighbour now and then, and a new one has no
     # velocity yet), but most walkers get their heading.
     assert (agreement > 0.5).mean() > 0.5 and (agreement > 0.5).sum() > 3 * (agreement < -0.5).sum(), agreement
+
+
+def test_carving_leaves_out_the_past_places_of_crossing_cylinders_and_keeps_the_standing_ones() -> None:
+    def carved_share(scenario: str) -> float:
+        env = CrowdNavEnv(scenario=scenario)
+        controller = make_controller("teacher-memory")
+        kept = total = 0
+        for seed in range(2):
+            obs, _ = env.reset(seed=seed)
+            controller.bind(env)
+            controller.reset()
+            for _ in range(30):
+                obs, _reward, terminated, truncated, _info = env.step(controller.act(obs))
+                if terminated or truncated:
+                    break
+                total += len(memory_obstacles(obs)[0])
+                kept += len(memory_obstacles(obs, carve=True)[0])
+        env.close()
+        return 1.0 - kept / total
+
+    standing, crossing = carved_share("static4"), carved_share("crossing8")
+    assert 0.0 <= standing < 0.05, "a standing cylinder's points mostly stay"
+    assert crossing > 2.0 * standing + 0.02, "a crossing cylinder leaves places the camera later reads past"
