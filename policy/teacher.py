@@ -124,7 +124,8 @@ class PrivilegedTeacher:
             in_view &= self._in_line_of_sight(state)
         self._last_seen_s[in_view] = self._clock_s
         self._seen_xy[in_view] = state["obstacle_xy"][in_view]
-        self._seen_vel[in_view] = state["obstacle_vel"][in_view]
+        if "obstacle_vel" in state:  # a visibility query may come with positions alone
+            self._seen_vel[in_view] = state["obstacle_vel"][in_view]
         usable = self._clock_s - self._last_seen_s <= self.config.memory_s
         self._clock_s += CONTROL_PERIOD_S  # act() is called once per control tick
         self._planned = usable
