@@ -95,25 +95,32 @@ def remembered_points(
     period_s: float = CONTROL_PERIOD_S,
     mirrored: bool = False,
     accel: AccelerationLimits | None = None,
+    carve: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The profile sectors of the last `steps` frames as points in the present robot frame.
 
     Returns x, y (forward, left), the depth each was seen at (m, along the optical axis) and 0/1 seen, each
-    (B, steps, bins); the last frame is the present one."""
+    (B, steps, bins); the last frame is the present one. With `carve`, a point a later frame saw through
+    (`seen_through`) is not seen."""
     _batch, _length, bins = depth_history.shape
+    if carve and mirrored:
+        raise ValueError("carve needs the map the right way round: a mirrored map's points are not where seen")
     if tan_bearing is None:
         tan_bearing = sector_bearings(bins)
     tan_bearing = tan_bearing.to(depth_history.device, depth_history.dtype)
     theta, pos_x, pos_y = frame_poses(action_history, valid, period_s, accel)
+    theta, pos_x, pos_y = theta[:, -steps:], pos_x[:, -steps:], pos_y[:, -steps:]
     # The frames that are remembered, and their points in the robot frame of their time.
     near = depth_history[:, -steps:]
     seen = (near > 0.0).to(near.dtype) * valid[:, -steps:, None]
     z = PROFILE_MAX_M * (1.0 - near)
     local_x = CAMERA_FORWARD_M + z
     local_y = (-z if mirrored else z) * tan_bearing  # tan_bearing is left positive, as y is
-    th = theta[:, -steps:, None]
-    world_x = pos_x[:, -steps:, None] + torch.cos(th) * local_x - torch.sin(th) * local_y
-    world_y = pos_y[:, -steps:, None] + torch.sin(th) * local_x + torch.cos(th) * local_y
+    th = theta[..., None]
+    world_x = pos_x[..., None] + torch.cos(th) * local_x - torch.sin(th) * local_y
+    world_y = pos_y[..., None] + torch.sin(th) * local_x + torch.cos(th) * local_y
+    if carve:
+        seen = seen * (1.0 - _read_past(theta, pos_x, pos_y, world_x, world_y, z, valid[:, -steps:]))
     # Into the present frame.
     now = theta[:, -1:, None]
     rel_x = world_x - pos_x[:, -1:, None]
@@ -128,42 +135,42 @@ def seen_through(
     action_history: torch.Tensor,
     valid: torch.Tensor,
     steps: int = EGO_STEPS,
-    image_width: int = 80,
-    hfov_deg: float | None = None,
-    margin_m: float = 0.15,
     period_s: float = CONTROL_PERIOD_S,
     accel: AccelerationLimits | None = None,
 ) -> torch.Tensor:
     """(B, steps, bins) 1 where a remembered profile point was seen through by a later frame, else 0.
 
     A point stands where its obstacle was when the camera saw it. When a later frame looks along the point's
-    bearing and reads a range beyond it (by `margin_m`; nothing within 3 m counts as 3 m), the place is
-    empty now: its obstacle moved on. Without this, a walker the camera follows leaves a trail of its past
-    places in the memory, a wall where there is none. Each point is put into each later frame's camera by
-    the same dead reckoning as `remembered_points`, and into the profile sector its bearing falls in."""
-    _batch, _length, bins = depth_history.shape
-    hfov = math.radians(hfov_deg if hfov_deg is not None else D435Config().hfov_deg)
-    focal = (image_width / 2.0) / math.tan(hfov / 2.0)
-    columns = image_width // bins
-    tan_bearing = sector_bearings(bins, image_width, hfov_deg).to(depth_history.device, depth_history.dtype)
-    theta, pos_x, pos_y = frame_poses(action_history, valid, period_s, accel)
-    theta, pos_x, pos_y = theta[:, -steps:], pos_x[:, -steps:], pos_y[:, -steps:]
-    near = depth_history[:, -steps:]
-    live = valid[:, -steps:]
-    z = PROFILE_MAX_M * (1.0 - near)
-    local_x, local_y = CAMERA_FORWARD_M + z, z * tan_bearing
-    cos_k, sin_k = torch.cos(theta)[..., None], torch.sin(theta)[..., None]
-    world_x = pos_x[..., None] + cos_k * local_x - sin_k * local_y  # (B, K, P): frame k's points
-    world_y = pos_y[..., None] + sin_k * local_x + cos_k * local_y
+    bearing and reads a range beyond it (by `CARVE_MARGIN_M`; nothing within 3 m counts as 3 m), the place
+    is empty now: its obstacle moved on. Without this, a walker the camera follows leaves a trail of its past
+    places in the memory, a wall where there is none. `remembered_points(carve=True)` leaves these out."""
+    kept = remembered_points(depth_history, action_history, valid, steps, period_s=period_s, accel=accel,
+                             carve=True)[3]
+    return remembered_points(depth_history, action_history, valid, steps, period_s=period_s, accel=accel)[3] - kept
+
+
+CARVE_MARGIN_M = 0.15
+"""How far beyond a remembered point a later frame must read for the point to be carved."""
+
+
+def _read_past(theta: torch.Tensor, pos_x: torch.Tensor, pos_y: torch.Tensor, world_x: torch.Tensor,
+               world_y: torch.Tensor, z: torch.Tensor, live: torch.Tensor) -> torch.Tensor:
+    """(B, K, P) 1 where a later frame read past point (k, p), from the frames' poses (B, K) and their points
+    in the first frame's coordinates (B, K, P), as `remembered_points` has them. Each point is put into each
+    later frame's camera (the default 80-column pinhole the profiles come from) and into the profile sectors
+    within half a sector of its bearing: a point is known only to its sector, so both must read beyond it
+    (else an obstacle's edge is taken for the background past it)."""
+    bins = z.shape[-1]
+    width = 80
+    focal = (width / 2.0) / math.tan(math.radians(D435Config().hfov_deg) / 2.0)
+    columns = width // bins
     # Every point (k, p) in every frame j's camera: (B, K, P, J).
     dx = world_x[..., None] - pos_x[:, None, None, :]
     dy = world_y[..., None] - pos_y[:, None, None, :]
     cos_j, sin_j = torch.cos(theta)[:, None, None, :], torch.sin(theta)[:, None, None, :]
     ahead = cos_j * dx + sin_j * dy - CAMERA_FORWARD_M
     left = -sin_j * dx + cos_j * dy
-    column = image_width / 2.0 - focal * left / ahead.clamp_min(1e-3)
-    # A point is known to within its sector's width, so it may lie in either sector within half a width of
-    # its bearing: both must read beyond it (else an obstacle's edge is taken for the background past it).
+    column = width / 2.0 - focal * left / ahead.clamp_min(1e-3)
     first = torch.floor((column - columns / 2.0) / columns)
     second = torch.floor((column + columns / 2.0) / columns)
     in_view = (ahead > 0.05) & (first >= 0) & (second < bins)
@@ -171,11 +178,10 @@ def seen_through(
     either = ((first[..., None] == sectors) | (second[..., None] == sectors)).to(z.dtype)
     # The nearer of the two ranges frame j read there (one-hot over the sectors, no gather).
     read = PROFILE_MAX_M - (either * (PROFILE_MAX_M - z[:, None, None])).amax(-1)  # (B, K, P, J)
-    steps_idx = torch.arange(near.shape[1], device=z.device)
-    later = (steps_idx[None, :] > steps_idx[:, None]).to(z.dtype)  # [k, j]: frame j after frame k
-    past = (in_view & (read > ahead + margin_m)).to(z.dtype)
-    through = past * later[None, :, None, :] * live[:, None, None, :]
-    return through.amax(dim=-1)
+    frame = torch.arange(z.shape[1], device=z.device)
+    later = (frame[None, :] > frame[:, None]).to(z.dtype)  # [k, j]: frame j after frame k
+    past = (in_view & (read > ahead + CARVE_MARGIN_M)).to(z.dtype)
+    return (past * later[None, :, None, :] * live[:, None, None, :]).amax(dim=-1)
 
 
 def egocentric_memory(
@@ -219,12 +225,7 @@ def egocentric_memory(
     """
     batch, _length, bins = depth_history.shape
     x, y, z, seen = remembered_points(depth_history, action_history, valid, steps, tan_bearing, period_s,
-                                      mirrored, AccelerationLimits() if tracking else None)
-    if carve:
-        if mirrored:
-            raise ValueError("carve needs the map the right way round: a mirrored map's points are not where seen")
-        seen = seen * (1.0 - seen_through(depth_history, action_history, valid, steps, period_s=period_s,
-                                          accel=AccelerationLimits() if tracking else None))
+                                      mirrored, AccelerationLimits() if tracking else None, carve)
     nearest, nearness, member = _sector_map(x.reshape(batch, -1), y.reshape(batch, -1), seen.reshape(batch, -1),
                                             sectors)
     if tracking:

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from policy.ego_memory import EGO_STEPS, remembered_points, sector_bearings, sector_width_rad, seen_through
+from policy.ego_memory import EGO_STEPS, remembered_points, sector_bearings, sector_width_rad
 from policy.obstacle_tracker import track_forward
 from policy.teacher import PrivilegedTeacher, TeacherConfig
 from robot.platform import CONTROL_PERIOD_S, AccelerationLimits
@@ -54,10 +54,7 @@ def memory_obstacles(obs: dict[str, np.ndarray], steps: int = EGO_STEPS, track: 
     # The tracker pairs blobs across frames, so its dead reckoning models the base's acceleration limits (as the
     # student's tracking map does): without them a static cylinder seems to move while the robot speeds up.
     x, y, z, seen = remembered_points(depth_history, action_history, valid, steps, sector_bearings(bins),
-                                      accel=AccelerationLimits() if track else None)
-    if carve:
-        seen = seen * (1.0 - seen_through(depth_history, action_history, valid, steps,
-                                          accel=AccelerationLimits() if track else None))
+                                      accel=AccelerationLimits() if track else None, carve=carve)
     velocity = torch.zeros(*x.shape, 2)
     if track:
         x, y, velocity = track_forward(x, y, z, seen, CONTROL_PERIOD_S, sector_width_rad(bins))
