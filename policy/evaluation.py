@@ -323,6 +323,22 @@ def summarise(results: list[EpisodeResult], scenario: str, controller_spec: str,
     }
 
 
+RESULT_TABLE_HEADER = ("| scenario | success [95% CI] | collision (obstacle / wall) | timeout | mean time (s) | SPL | episodes |\n"
+                       "|---|---|---|---|---|---|---|")
+"""Header of `sanav eval-all`'s markdown table, the README's tables."""
+
+
+def result_row(summary: dict[str, Any]) -> str:
+    """One scenario's row of `sanav eval-all`'s table from its summary (as `summarise` or the JSON gives it), so the
+    README's tables can be checked against the JSON files they came from."""
+    lo, hi = summary["success_ci95"]
+    mean_time = summary["mean_time_s"]
+    return (f"| {summary['scenario']} | {summary['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] | "
+            f"{summary['collision_rate']:.3f} ({summary['collision_obstacle_rate']:.3f} / "
+            f"{summary['collision_wall_rate']:.3f}) | {summary['timeout_rate']:.3f} | "
+            f"{'-' if mean_time is None else f'{mean_time:.1f}'} | {summary['spl']:.3f} | {summary['episodes']} |")
+
+
 def write_json(summary: dict[str, Any], path: Path) -> None:
     """Atomic write, so a reader never sees half a result."""
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -269,12 +269,11 @@ def eval_all(
     """Evaluate one controller on every paper scenario and print a markdown table (the README's tables)."""
     from tqdm import tqdm
 
-    from policy.evaluation import evaluate, summarise, write_json
+    from policy.evaluation import RESULT_TABLE_HEADER, evaluate, result_row, summarise, write_json
 
     names = scenario or PAPER_SCENARIOS
     policy = _resolve_policy(policy)
-    rows = ["| scenario | success [95% CI] | collision (obstacle / wall) | timeout | mean time (s) | SPL | episodes |",
-            "|---|---|---|---|---|---|---|"]
+    rows = [RESULT_TABLE_HEADER]
     for name in names:
         _scenario_or_exit(name)
         with tqdm(total=episodes, desc=f"eval {name}", unit="ep", file=sys.stderr) as bar:
@@ -284,14 +283,7 @@ def eval_all(
         summary["supervisor"] = supervisor
         if out:
             write_json(summary, out / f"{name}.json")
-        lo, hi = summary["success_ci95"]
-        mean_time = summary["mean_time_s"]
-        rows.append(
-            f"| {name} | {summary['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] | {summary['collision_rate']:.3f} "
-            f"({summary['collision_obstacle_rate']:.3f} / {summary['collision_wall_rate']:.3f}) | "
-            f"{summary['timeout_rate']:.3f} | {'-' if mean_time is None else f'{mean_time:.1f}'} | "
-            f"{summary['spl']:.3f} | {summary['episodes']} |"
-        )
+        rows.append(result_row(summary))
     table = "\n".join(rows)
     console.print(table, highlight=False, soft_wrap=True)
     if out:
