@@ -120,7 +120,7 @@ def remembered_points(
     world_x = pos_x[..., None] + torch.cos(th) * local_x - torch.sin(th) * local_y
     world_y = pos_y[..., None] + torch.sin(th) * local_x + torch.cos(th) * local_y
     if carve:
-        seen = seen * (1.0 - _read_past(theta, pos_x, pos_y, world_x, world_y, z, valid[:, -steps:]))
+        seen = seen * (1.0 - _read_past(theta, pos_x, pos_y, world_x, world_y, z, valid[:, -steps:], tan_bearing))
     # Into the present frame.
     now = theta[:, -1:, None]
     rel_x = world_x - pos_x[:, -1:, None]
@@ -154,25 +154,24 @@ CARVE_MARGIN_M = 0.15
 
 
 def _read_past(theta: torch.Tensor, pos_x: torch.Tensor, pos_y: torch.Tensor, world_x: torch.Tensor,
-               world_y: torch.Tensor, z: torch.Tensor, live: torch.Tensor) -> torch.Tensor:
+               world_y: torch.Tensor, z: torch.Tensor, live: torch.Tensor, tan_bearing: torch.Tensor) -> torch.Tensor:
     """(B, K, P) 1 where a later frame read past point (k, p), from the frames' poses (B, K) and their points
     in the first frame's coordinates (B, K, P), as `remembered_points` has them. Each point is put into each
-    later frame's camera (the default 80-column pinhole the profiles come from) and into the profile sectors
-    within half a sector of its bearing: a point is known only to its sector, so both must read beyond it
-    (else an obstacle's edge is taken for the background past it)."""
+    later frame's camera (the pinhole whose sector bearings `tan_bearing` are) and into the two profile
+    sectors whose centres bracket its bearing: a point is known only to its sector, so both must read beyond
+    it (else an obstacle's edge is taken for the background past it)."""
     bins = z.shape[-1]
-    width = 80
-    focal = (width / 2.0) / math.tan(math.radians(D435Config().hfov_deg) / 2.0)
-    columns = width // bins
+    # A pinhole's sector centres are evenly spaced in tan(bearing): a bearing's place on the sector axis.
+    tan_first, tan_step = tan_bearing[0], tan_bearing[1] - tan_bearing[0]
     # Every point (k, p) in every frame j's camera: (B, K, P, J).
     dx = world_x[..., None] - pos_x[:, None, None, :]
     dy = world_y[..., None] - pos_y[:, None, None, :]
     cos_j, sin_j = torch.cos(theta)[:, None, None, :], torch.sin(theta)[:, None, None, :]
     ahead = cos_j * dx + sin_j * dy - CAMERA_FORWARD_M
     left = -sin_j * dx + cos_j * dy
-    column = width / 2.0 - focal * left / ahead.clamp_min(1e-3)
-    first = torch.floor((column - columns / 2.0) / columns)
-    second = torch.floor((column + columns / 2.0) / columns)
+    place = (left / ahead.clamp_min(1e-3) - tan_first) / tan_step
+    first = torch.floor(place)
+    second = first + 1.0
     in_view = (ahead > 0.05) & (first >= 0) & (second < bins)
     sectors = torch.arange(bins, dtype=z.dtype, device=z.device)
     either = ((first[..., None] == sectors) | (second[..., None] == sectors)).to(z.dtype)

@@ -210,3 +210,19 @@ def _only(profiles: torch.Tensor, sectors: list[int]) -> torch.Tensor:
     kept = torch.zeros_like(profiles)
     kept[..., sectors] = profiles[..., sectors]
     return kept
+
+
+def test_carving_puts_points_into_the_sectors_of_the_camera_whose_bearings_it_was_given() -> None:
+    from policy.ego_memory import remembered_points
+
+    # A narrower camera than the D435's: its sector 1 is at a bearing the D435's profile has in another sector
+    # (carving that took every camera for the D435 kept this point). Frame 0 saw a point there at 1.5 m; every later frame reads 1 m except in sectors 1 and 2, the two whose
+    # centres bracket that bearing, where it reads nothing within 3 m: the point was seen past.
+    narrow = sector_bearings(PROFILE_BINS, hfov_deg=60.0)
+    profiles, actions, valid = _histories()
+    profiles[0, -15:] = _nearness(1.0)
+    profiles[0, -14:, 1:3] = 0.0
+    profiles[0, -15, 1] = _nearness(1.5)
+    seen = remembered_points(profiles, actions, valid, steps=15, tan_bearing=narrow, carve=True)[3][0]
+    assert seen[0, 1] == 0.0, "read past in the sectors of its own camera"
+    assert seen[0, 5] == 1.0 and seen[1:, 5].sum() == 14.0, "a place read at 1 m in every frame stands"
