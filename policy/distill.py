@@ -213,7 +213,7 @@ LARGE_ARENA_M = 6.0
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
                 memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
                 belief_spread_mps: float | None = None, large_arena_gap_m: float | None = None,
-                occlusion: bool = False, belief_coast_s: float = 0.0) -> PrivilegedTeacher:
+                occlusion: bool = False, belief_coast_s: float = 0.0, look_weight: float = 0.0) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
     `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
@@ -237,7 +237,8 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
         # What one depth frame and the action history can explain: obstacles seen lately, where they stand
         # (not how they move, except for fast walkers, who must be led), and keeping the way it turns.
         config = replace(config, fov_deg=env.camera.hfov_deg, use_velocity=fast, turn_consistency_weight=0.2,
-                         belief_spread_mps=belief_spread_mps, occlusion=occlusion, belief_coast_s=belief_coast_s)
+                         belief_spread_mps=belief_spread_mps, occlusion=occlusion, belief_coast_s=belief_coast_s,
+                         look_weight=look_weight)
     if safety_gap_m is not None:
         config = replace(config, safety_gap_m=safety_gap_m)
     if memory_s is not None:

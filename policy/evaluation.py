@@ -65,12 +65,14 @@ class TeacherController:
 
     def __init__(self, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
                  memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
-                 belief_spread_mps: float | None = None, occlusion: bool = False, belief_coast_s: float = 0.0) -> None:
+                 belief_spread_mps: float | None = None, occlusion: bool = False, belief_coast_s: float = 0.0,
+                 look_weight: float = 0.0) -> None:
         self.env = None
         self.teacher = None
         self.settings = {"fov_aware": fov_aware, "full_for_crossing": full_for_crossing, "safety_gap_m": safety_gap_m,
                          "memory_s": memory_s, "search": search, "search_spin_s": search_spin_s,
-                         "belief_spread_mps": belief_spread_mps, "occlusion": occlusion, "belief_coast_s": belief_coast_s}
+                         "belief_spread_mps": belief_spread_mps, "occlusion": occlusion, "belief_coast_s": belief_coast_s,
+                         "look_weight": look_weight}
         """`policy.distill.teacher_for`'s keyword arguments."""
         self.name = "teacher-fov" if fov_aware else "teacher"
 
@@ -89,7 +91,7 @@ class TeacherController:
 
 
 TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s", "spin": "search_spin_s", "belief": "belief_spread_mps",
-                   "coast": "belief_coast_s"}
+                   "coast": "belief_coast_s", "look": "look_weight"}
 
 
 def parse_teacher_spec(spec: str) -> TeacherController:

@@ -74,6 +74,16 @@ class TeacherConfig:
     """How long "spin_then_waypoint" spins first (None: one full turn at `search_w_radps`)."""
     search_reach_m: float = 0.5
     """Within this of the search waypoint the search turns on the spot (the waypoint is reached)."""
+    look_weight: float = 0.0
+    """With `fov_deg`: reward per candidate for how long ago the directions it would put in view were last in
+    view (active perception). A camera of 87 degrees misses whatever walks in from the side; a planner that
+    glances where it has not looked lately learns of it sooner. 0: off."""
+    look_ahead_s: float = 0.5
+    """When the glance is judged: the candidate's heading this far into its rollout."""
+    look_cap_s: float = 2.0
+    """Staleness counts up to this (older is as unknown as never seen)."""
+    look_bins: int = 24
+    """World-frame bearings (about the robot) whose staleness is kept."""
 
 
 SEARCH_MODES = ("spin", "waypoint", "spin_then_waypoint")
@@ -103,6 +113,8 @@ class PrivilegedTeacher:
         self._planned: np.ndarray | None = None
         """The mask `visible_obstacles` last gave: what the last `act` planned with."""
         self._clock_s = 0.0
+        self._stale_s = np.full(self.config.look_bins, self.config.look_cap_s)
+        """Seconds since each world-frame bearing was last inside the FOV (capped)."""
 
     def visible_obstacles(self, state: dict[str, np.ndarray]) -> np.ndarray:
         """Boolean mask of obstacles the planner may use: all, or those seen within the memory window."""
@@ -209,6 +221,7 @@ class PrivilegedTeacher:
         cfg = self.config
         pose = state["robot_pose"]
         target = state["target_xy"]
+        look = self._look_value(float(pose[2])) if cfg.look_weight and cfg.fov_deg is not None else None
         searching = cfg.search_until_found and not bool(state.get("target_found", True))
         spinning = searching and self._search_spins(state)
         if searching and not spinning:
@@ -250,10 +263,31 @@ class PrivilegedTeacher:
         bearing = np.arctan2(target[1] - final[:, 1], target[0] - final[:, 0])
         heading_error = np.abs(np.angle(np.exp(1j * (bearing - final_heading))))
         score = progress + clearance - cfg.heading_weight * heading_error / np.pi
+        if look is not None:
+            score = score + cfg.look_weight * look
         if cfg.turn_consistency_weight:
             w_now = float(state["robot_twist"][-1])  # (v, lateral, w)
             score = score - cfg.turn_consistency_weight * np.abs(self.candidates[:, 1] - w_now) / (2 * W_MAX_RADPS)
         return score, min_gap
+
+    def _bin_centres(self) -> np.ndarray:
+        return (np.arange(self.config.look_bins) + 0.5) * (2 * np.pi / self.config.look_bins) - np.pi
+
+    def _in_fov(self, heading: np.ndarray) -> np.ndarray:
+        """(len(heading), look_bins): which bearing bins lie inside the FOV at each heading."""
+        off = np.angle(np.exp(1j * (self._bin_centres()[None, :] - np.asarray(heading, float)[:, None])))
+        return np.abs(off) < np.radians(self.config.fov_deg) / 2
+
+    def _look_value(self, yaw: float) -> np.ndarray:
+        """Per candidate, the mean staleness (0..1) of the bearings its heading `look_ahead_s` on puts in view;
+        then ages every bin and refreshes the ones in view now (once per tick, from `_score`)."""
+        cfg = self.config
+        ahead = yaw + self.candidates[:, 1] * cfg.look_ahead_s
+        view = self._in_fov(ahead)
+        value = (view * self._stale_s[None, :]).sum(1) / np.maximum(view.sum(1), 1) / cfg.look_cap_s
+        self._stale_s = np.minimum(self._stale_s + CONTROL_PERIOD_S, cfg.look_cap_s)
+        self._stale_s[self._in_fov(np.array([yaw]))[0]] = 0.0
+        return value
 
     def _search_spins(self, state: dict[str, np.ndarray]) -> bool:
         """Whether a searching tick turns on the spot (else it drives to the search waypoint)."""

@@ -258,7 +258,7 @@ def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval
     assert controller.teacher.config == teacher_for(env, True, True, 0.2, 2.0).config
     plain = {"fov_aware": False, "full_for_crossing": False, "safety_gap_m": None, "memory_s": None,
              "search": False, "search_spin_s": None, "belief_spread_mps": None, "occlusion": False,
-             "belief_coast_s": 0.0}
+             "belief_coast_s": 0.0, "look_weight": 0.0}
     assert make_controller("teacher").settings == plain
     assert make_controller("teacher-fov:search").settings == {**plain, "fov_aware": True, "search": True}
     assert make_controller("teacher-fov:search=auto,spin=3").settings == {
@@ -317,6 +317,24 @@ def test_a_coasting_belief_carries_an_obstacle_out_of_view_on_by_its_last_seen_v
     from policy.evaluation import make_controller
 
     assert make_controller("teacher-fov:belief=0.2,coast=0.5").settings["belief_coast_s"] == 0.5
+
+
+def test_a_looking_teacher_glances_where_it_has_not_looked_lately_and_forgets_what_it_just_saw() -> None:
+    from policy.evaluation import make_controller
+
+    # An empty arena, the target straight ahead: after a second of looking ahead, everything but the view
+    # ahead is stale, so the looking teacher turns away from the straight line the plain one keeps.
+    plain = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=87.0))
+    looking = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=87.0, look_weight=3.0))
+    for _ in range(10):
+        straight, glance = plain.act(state([], [])), looking.act(state([], []))
+    assert abs(straight[1]) < 1e-6 and abs(glance[1]) > 0.2
+    ahead = looking._in_fov(np.array([0.0]))[0]
+    assert ahead.any() and np.all(looking._stale_s[ahead] == 0.0)
+    assert np.all(looking._stale_s[~ahead] == TeacherConfig().look_cap_s), "unseen directions stay unknown"
+    looking.reset()
+    assert np.all(looking._stale_s == TeacherConfig().look_cap_s)
+    assert make_controller("teacher-fov:look=0.3").settings["look_weight"] == 0.3
 
 
 def test_a_wider_gap_keeps_the_teacher_further_from_a_standing_obstacle() -> None:
