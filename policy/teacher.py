@@ -76,7 +76,7 @@ class TeacherConfig:
     """Within this of the search waypoint the search turns on the spot (the waypoint is reached)."""
     look_weight: float = 0.0
     """With `fov_deg`: reward per candidate for how long ago the directions it would put in view were last in
-    view (active perception). A camera of 87 degrees misses whatever walks in from the side; a planner that
+    view (active perception). A camera of 69 degrees misses whatever walks in from the side; a planner that
     glances where it has not looked lately learns of it sooner. 0: off."""
     look_ahead_s: float = 0.5
     """When the glance is judged: the candidate's heading this far into its rollout."""

@@ -324,8 +324,8 @@ def test_a_looking_teacher_glances_where_it_has_not_looked_lately_and_forgets_wh
 
     # An empty arena, the target straight ahead: after a second of looking ahead, everything but the view
     # ahead is stale, so the looking teacher turns away from the straight line the plain one keeps.
-    plain = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=87.0))
-    looking = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=87.0, look_weight=3.0))
+    plain = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=69.4))
+    looking = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=69.4, look_weight=3.0))
     for _ in range(10):
         straight, glance = plain.act(state([], [])), looking.act(state([], []))
     assert abs(straight[1]) < 1e-6 and abs(glance[1]) > 0.2
