@@ -20,6 +20,7 @@ import numpy as np
 
 from policy.teacher import SEARCH_MODES
 from safety.rules import Outcome
+from sim.collision_geometry import collision_breakdown
 
 
 class Controller(Protocol):
@@ -300,6 +301,9 @@ def summarise(results: list[EpisodeResult], scenario: str, controller_spec: str,
     def rate(k: int) -> float:
         return k / n if n else 0.0
 
+    collision_reports = [{"episode": r.index, **r.stats["collision"]} for r in results
+                         if r.outcome == Outcome.COLLISION_OBSTACLE.value and r.stats.get("collision")]
+
     return {
         "scenario": scenario,
         "policy": controller_spec,
@@ -322,6 +326,8 @@ def summarise(results: list[EpisodeResult], scenario: str, controller_spec: str,
         "time_within_0.45m_s": _mean(r.stats["time_within_0.45m_s"] for r in results),
         "time_within_1.2m_s": _mean(r.stats["time_within_1.2m_s"] for r in results),
         "outcomes": [r.outcome for r in results],
+        "obstacle_collisions": collision_reports,
+        "collision_breakdown": collision_breakdown(collision_reports),
     }
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S, FOOTPRINT_RADIUS_M, V_MAX_MPS, W_MAX_RADPS
+from sim.collision_geometry import obstacles_in_view
 from sim.layout import TARGET_BASE_RADIUS_M
 
 
@@ -126,12 +127,8 @@ class PrivilegedTeacher:
             self._seen_xy = np.array(state["obstacle_xy"], dtype=float)
             self._seen_vel = np.zeros_like(self._seen_xy)
             self._clock_s = 0.0
-        x, y, yaw = state["robot_pose"]
-        rel = state["obstacle_xy"] - np.array([x, y])
-        dist = np.linalg.norm(rel, axis=1)
-        bearing = np.angle(np.exp(1j * (np.arctan2(rel[:, 1], rel[:, 0]) - yaw)))
-        angular_radius = np.arctan2(self.obstacle_radius, np.maximum(dist, 1e-6))
-        in_view = (np.abs(bearing) - angular_radius < np.radians(self.config.fov_deg) / 2) & (dist < self.config.view_range_m)
+        in_view = obstacles_in_view(state["robot_pose"], state["obstacle_xy"], self.obstacle_radius,
+                                    self.config.fov_deg, self.config.view_range_m)
         if self.config.occlusion:
             in_view &= self._in_line_of_sight(state)
         self._last_seen_s[in_view] = self._clock_s

@@ -107,6 +107,13 @@ def _summary_table(summary: dict) -> Table:
     table.add_row("mean minimum clearance (m)", num("mean_min_clearance_m"), "")
     table.add_row("target in view (fraction of steps)", num("target_in_view_fraction"), "")
     table.add_row("jerk RMS (m/s^3)", num("jerk_rms_mps3", "{:.2f}"), "")
+    breakdown = summary.get("collision_breakdown")
+    if breakdown and breakdown["obstacle_collisions"]:
+        table.add_row("obstacle hits: in view / unseen <= 1 s / longer",
+                      f"{breakdown['in_view_at_contact']} / {breakdown['out_of_view_up_to_1s']} / "
+                      f"{breakdown['out_of_view_over_1s_or_never']}", "")
+        table.add_row("  median |bearing| (deg) / obstacle faster",
+                      f"{breakdown['median_abs_bearing_deg']:.0f} / {breakdown['obstacle_closing_faster']}", "")
     if summary.get("time_within_1.2m_s"):
         table.add_row("time within 0.45 m / 1.2 m of a pedestrian (s)", f"{num('time_within_0.45m_s', '{:.2f}')} / {num('time_within_1.2m_s', '{:.2f}')}", "")
     return table

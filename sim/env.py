@@ -25,6 +25,7 @@ from robot.platform import (
     WHEEL_SEPARATION_M,
 )
 from safety.rules import DEFAULT_LIMITS, EpisodeLimits, Outcome, episode_outcome
+from sim.collision_geometry import describe_collision, obstacles_in_view
 from sim.d435 import D435Config, apply_depth_model
 from sim.detection_emulation import (
     DETECTOR_CAMERA,
@@ -70,6 +71,8 @@ class EpisodeStats:
     time_close_pedestrian_s: float = 0.0
     optimal_path_m: float = 0.0
     actions: list[tuple[float, float]] = field(default_factory=list)
+    collision: dict[str, float | None] | None = None
+    """How an obstacle collision happened (`sim.collision_geometry.CollisionReport`), else None."""
 
     def summary(self) -> dict[str, float]:
         acts = np.array(self.actions, dtype=float).reshape(-1, 2)
@@ -87,6 +90,7 @@ class EpisodeStats:
             "jerk_rms_mps3": jerk_rms,
             "time_within_0.45m_s": self.time_close_pedestrian_s,
             "time_within_1.2m_s": self.time_near_pedestrian_s,
+            "collision": self.collision,
         }
 
 
@@ -171,6 +175,8 @@ class CrowdNavEnv(gym.Env):
         self._gaps = gaps
         self._stats = EpisodeStats(optimal_path_m=max(gaps.target - self.limits.success_gap_m, 0.0))
         self._stats.min_clearance_m = min(gaps.obstacle, gaps.wall)
+        self._last_in_view_s = np.full(len(self.world.obstacle_xy), -np.inf)
+        self._note_obstacles_in_view()
         detection, depth, _ = self._sense()
         self._push_history(detection, np.zeros(2, np.float32), depth)
         self._last_detection = detection
@@ -228,6 +234,9 @@ class CrowdNavEnv(gym.Env):
             self.reward_config,
         )
         self._update_stats(pending.before_xy, clearance, detection, act, gaps)
+        self._note_obstacles_in_view()
+        if outcome is Outcome.COLLISION_OBSTACLE:
+            self._stats.collision = self._collision_report()
         self._outcome = outcome
         self._last_detection = detection
         terminated = outcome in (Outcome.SUCCESS, Outcome.COLLISION_OBSTACLE, Outcome.COLLISION_WALL)
@@ -320,6 +329,21 @@ class CrowdNavEnv(gym.Env):
         self._odometry = np.array(
             [x + v * CONTROL_PERIOD_S * math.cos(mid), y + v * CONTROL_PERIOD_S * math.sin(mid), yaw + w * CONTROL_PERIOD_S]
         )
+
+    def _note_obstacles_in_view(self) -> None:
+        """Stamp the obstacles inside the camera's FOV now (for the collision report's `unseen_s`)."""
+        seen = obstacles_in_view(self.world.robot_pose, self.world.obstacle_xy, self.scenario.obstacles.radius_m,
+                                 self.camera.hfov_deg, self.camera.max_z_m)
+        self._last_in_view_s[seen] = self.world.time_s
+
+    def _collision_report(self) -> dict[str, float | None]:
+        pose = self.world.robot_pose
+        forward, lateral, _w = self.world.robot_twist
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        velocity = np.array([c * forward - s * lateral, s * forward + c * lateral])
+        obstacle_vel = self._motion.vel if self._motion is not None else np.zeros((0, 2))
+        return describe_collision(pose, velocity, self.world.obstacle_xy, obstacle_vel,
+                                  self.world.time_s - self._last_in_view_s).as_dict()
 
     def _update_stats(self, before_xy, clearance, detection, act, gaps) -> None:
         s = self._stats
