@@ -74,7 +74,7 @@ class EpisodeStats:
     collision: dict[str, float | None] | None = None
     """How an obstacle collision happened (`sim.collision_geometry.CollisionReport`), else None."""
 
-    def summary(self) -> dict[str, float]:
+    def summary(self) -> dict[str, Any]:
         acts = np.array(self.actions, dtype=float).reshape(-1, 2)
         if len(acts) >= 3:
             jerk = np.diff(acts[:, 0], n=2) / CONTROL_PERIOD_S**2
