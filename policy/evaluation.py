@@ -97,11 +97,12 @@ TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s", "spin": "search_
 
 def parse_teacher_spec(spec: str) -> TeacherController:
     """'teacher' or 'teacher-fov', optionally with
-    ':gap=M,memory=S,crossing=full,search[=MODE],spin=S,belief=V,coast=S,occlusion=1' (`sanav distill`'s
+    ':gap=M,memory=S,crossing=full,search[=MODE],spin=S,belief=V,coast=S,occlusion=1,look=W' (`sanav distill`'s
     --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search with --teacher-search-mode,
     --teacher-belief). For evaluation only: spin=S, how long spin_then_waypoint turns first; occlusion=1, a
     teacher-fov that sees only what is in the camera's line of sight; coast=S, a believing teacher's obstacles
-    out of view carried on by their last-seen velocity for up to S seconds."""
+    out of view carried on by their last-seen velocity for up to S seconds; look=W, a teacher-fov that glances
+    where it has not looked lately (`TeacherConfig.look_weight`)."""
     kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {"fov_aware": kind == "teacher-fov"}
     for item in filter(None, options.split(",")):
@@ -121,7 +122,7 @@ def parse_teacher_spec(spec: str) -> TeacherController:
             number = float("nan")
         if key not in TEACHER_OPTIONS or not number > 0.0:
             raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0), crossing=full, "
-                             f"search[={'|'.join((*SEARCH_MODES, 'auto'))}], spin=S, belief=V, coast=S (> 0) or occlusion=1")
+                             f"search[={'|'.join((*SEARCH_MODES, 'auto'))}], spin=S, belief=V, coast=S, look=W (> 0) or occlusion=1")
         kwargs[TEACHER_OPTIONS[key]] = number
     return TeacherController(**kwargs)
 
