@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from policy.checkpoint import describe_mismatch, load_agent, save_policy
+from policy.danger import DangerGauge
 from policy.networks import obs_to_tensors
 from sim.reward import RewardConfig
 
@@ -82,6 +83,10 @@ class PpoConfig:
     """Terminal reward of a collision in place of sim/reward.py's (None: keep it). Lower weighs a crash
     heavier against the seconds of a detour: the students crash where their teacher does not, and all but
     never time out, so the trade the step penalty sets is one a fine-tune may move."""
+    danger_weight: float = 0.0
+    """Penalty per step at full danger (`policy.danger`: no command keeps any gap over the next second, by
+    the true state), in sim/reward.py's units; 0: off. A privileged shaping term for the near misses, which
+    come earlier and several times as often as the crashes."""
     reward_scale: float = 0.1
     max_grad_norm: float = 0.5
     num_threads: int = 2
@@ -100,6 +105,8 @@ class PpoConfig:
             raise ValueError(f"collision_reward {self.collision_reward}: must be below 0")
         if not 1 <= self.workers <= len(self.slots):
             raise ValueError(f"workers {self.workers}: 1 to the {len(self.slots)} slots")
+        if self.danger_weight < 0:
+            raise ValueError(f"danger_weight {self.danger_weight}: 0 (off) or above")
         if self.temperature <= 0:
             raise ValueError(f"temperature {self.temperature}: must be above 0")
         for name in ("rollout_steps", "epochs", "minibatch", "iterations"):
@@ -200,6 +207,8 @@ class RolloutWorker:
         self.critic = Critic(self.agent.encoder.out_features)
         self.commands = self.agent.scaler.to_raw(self.agent.actor.commands).numpy()
         self.envs = [CrowdNavEnv(scenario=name, reward=reward_config(config)) for name in slots]
+        self.gauges: list[DangerGauge | None] = [None] * len(self.envs)
+        """Each env's danger gauge for its present episode (its walls), made at the episode's reset."""
         self.obs: list[dict[str, np.ndarray]] | None = None
         self.elapsed = np.zeros(len(self.envs))
 
@@ -214,12 +223,14 @@ class RolloutWorker:
         sampler = torch.Generator().manual_seed(int(rng.integers(1 << 62)))
         if self.obs is None:  # a fresh run, or a resumed one: new episodes
             self.obs = [env.reset(seed=int(rng.integers(1 << 31)))[0] for env in self.envs]
+            self.gauges = [self._gauge(env) for env in self.envs]
         steps, n, grid = cfg.rollout_steps, len(self.envs), len(self.commands)
         out: dict[str, Any] = {"obs": [], "state": np.zeros((steps, n, CRITIC_STATE), np.float32),
                                "action": np.zeros((steps, n), np.int64), "logp": np.zeros((steps, n), np.float32),
                                "anchor_logp": np.zeros((steps, n, grid), np.float32),
                                "value": np.zeros((steps, n), np.float32), "reward": np.zeros((steps, n), np.float32),
-                               "done": np.zeros((steps, n), np.float32), "outcomes": []}
+                               "done": np.zeros((steps, n), np.float32),
+                               "danger": np.zeros((steps, n), np.float32), "outcomes": []}
         for t in range(steps):
             batch = _stack(self.obs)
             state = np.stack([critic_state(env, e) for env, e in zip(self.envs, self.elapsed, strict=True)])
@@ -236,6 +247,9 @@ class RolloutWorker:
             for i, env in enumerate(self.envs):
                 obs, reward, terminated, truncated, info = env.step(self.commands[int(action[i])])
                 self.elapsed[i] = info["elapsed_s"]
+                if cfg.danger_weight:
+                    out["danger"][t, i] = self.gauges[i].danger(env.privileged_state())
+                    reward -= cfg.danger_weight * out["danger"][t, i]
                 out["reward"][t, i] = reward * cfg.reward_scale
                 # The 30 s timeout ends an episode as the task does (with its own reward), not bootstrapped
                 # through: the critic reads the time elapsed, so it knows how near the end a state is.
@@ -243,6 +257,7 @@ class RolloutWorker:
                     out["done"][t, i] = 1.0
                     out["outcomes"].append((env.scenario.name, info["outcome"]))
                     obs, _info = env.reset(seed=int(rng.integers(1 << 31)))
+                    self.gauges[i] = self._gauge(env)
                     self.elapsed[i] = 0.0
                 self.obs[i] = obs
         state = np.stack([critic_state(env, e) for env, e in zip(self.envs, self.elapsed, strict=True)])
@@ -251,6 +266,12 @@ class RolloutWorker:
             out["last_value"] = self.critic(features, torch.as_tensor(state)).numpy()
         out["obs"] = _stack(out["obs"])  # (T, n, ...)
         return out
+
+
+    def _gauge(self, env) -> DangerGauge | None:
+        if not self.config.danger_weight:
+            return None
+        return DangerGauge(env.scenario.obstacles.radius_m, env.world.walls)
 
 
 def _worker_loop(config: PpoConfig, slots: list[str], worker: int, conn) -> None:
@@ -381,7 +402,7 @@ class PpoFinetuner:
                 worker.send(weights, self.iteration)
             parts = [worker.receive() for worker in self.workers]
         buffer: dict[str, Any] = {key: np.concatenate([p[key] for p in parts], axis=1)
-                                  for key in ("state", "action", "logp", "anchor_logp", "value", "reward", "done")}
+                                  for key in ("state", "action", "logp", "anchor_logp", "value", "reward", "done", "danger")}
         buffer["obs"] = {key: np.concatenate([p["obs"][key] for p in parts], axis=1) for key in parts[0]["obs"]}
         last_value = np.concatenate([p["last_value"] for p in parts])
         outcomes: Counter = Counter(o for p in parts for o in p["outcomes"])
@@ -479,6 +500,7 @@ class PpoFinetuner:
                        "success": sum(v for (_s, o), v in outcomes.items() if o == "success") / max(episodes, 1),
                        "outcomes": json.dumps({f"{s}:{o}": v for (s, o), v in sorted(outcomes.items())}),
                        "mean_reward": float(buffer["reward"].mean() / cfg.reward_scale),
+                       **({"mean_danger": round(float(buffer["danger"].mean()), 5)} if cfg.danger_weight else {}),
                        **{k: round(v, 5) for k, v in stats.items()},
                        f"eval_success_{cfg.eval_scenario}": judged, "collect_s": round(t1 - t0, 1),
                        "update_s": round(time.monotonic() - t1, 1), "wall_clock_s": round(wall_clock_s, 1)}

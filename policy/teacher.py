@@ -213,6 +213,11 @@ class PrivilegedTeacher:
         pick = int(np.argmin(regret))  # the first of the best, as argmax of the score
         return self.candidates[pick].astype(np.float32), regret.reshape(self.config.v_samples, self.config.w_samples)
 
+    def candidate_gaps(self, state: dict[str, np.ndarray]) -> np.ndarray:
+        """Every candidate's smallest rollout gap to anything (m), as the pick sees it (`policy.danger` reads it).
+        With `fov_deg` this advances the memory's clock, as `act` does."""
+        return self._score(state)[1]
+
     def _score(self, state: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Every candidate's planner score (higher is better) and its rollout's smallest gap to anything."""
         cfg = self.config

@@ -455,6 +455,7 @@ def finetune(
     temperature: Annotated[float, typer.Option(help="The student acts by sampling softmax(scores / T) while it learns.")] = 0.5,
     reward: Annotated[str, typer.Option(help="paper (the env's reward, sim/reward.py) or progress (its step, progress and terminal terms only).")] = "paper",
     collision_reward: Annotated[float | None, typer.Option(help="Terminal reward of a collision in place of sim/reward.py's -30 (lower: crashes weigh more against the time a detour takes).")] = None,
+    danger_weight: Annotated[float, typer.Option(help="Privileged shaping: penalty per step at full danger (policy/danger.py: no command keeps any gap over the next second, by the true state); 0: off.")] = 0.0,
     num_threads: Annotated[int, typer.Option(help="torch threads of the updates.")] = 2,
     workers: Annotated[int, typer.Option(help="Processes that step the env slots (1: this one).")] = 2,
     eval_every: Annotated[int, typer.Option(help="Judge (and keep iterN_policy.pt) every N iterations; 0: never.")] = 10,
@@ -469,7 +470,7 @@ def finetune(
         chosen = tuple(s.strip() for s in slots.split(",")) if slots else DEFAULT_SLOTS
         cfg = PpoConfig(init_from=str(init_from), iterations=iterations, hours=hours, seed=seed, slots=chosen,
                         rollout_steps=rollout_steps, lr=lr, kl_weight=kl_weight, temperature=temperature, reward=reward,
-                        collision_reward=collision_reward,
+                        collision_reward=collision_reward, danger_weight=danger_weight,
                         num_threads=num_threads, workers=min(workers, len(chosen)), eval_every=eval_every)
         for name in set(cfg.slots):
             _scenario_or_exit(name)

@@ -196,3 +196,18 @@ def test_two_worker_processes_step_every_slot_and_join_in_worker_order(tmp_path)
     np.testing.assert_array_equal(present, [8, 12, 4])
     with pytest.raises(ValueError, match="workers"):
         _tiny(workers=3, slots=("static4", "dynamic4"))
+
+
+def test_the_danger_weight_takes_the_gauge_off_each_step_s_reward_and_nothing_else(tmp_path) -> None:
+    slots = ("crossing12", "dynamic12")  # walkers cut across: near misses and crashes within 40 steps
+    plain = PpoFinetuner(_tiny(iterations=1, rollout_steps=40, slots=slots), tmp_path / "plain")
+    shaped = PpoFinetuner(_tiny(iterations=1, rollout_steps=40, slots=slots, danger_weight=2.0), tmp_path / "shaped")
+    a, _ = plain.collect()
+    b, _ = shaped.collect()
+    # Same seed, same student: the same commands in the same episodes; only the rewards differ.
+    np.testing.assert_array_equal(a["action"], b["action"])
+    assert np.all((b["danger"] >= 0.0) & (b["danger"] <= 1.0)) and not a["danger"].any()
+    assert (b["danger"] == 1.0).any() and (b["danger"] == 0.0).any()
+    np.testing.assert_allclose(b["reward"], a["reward"] - 2.0 * b["danger"] * shaped.config.reward_scale, atol=1e-6)
+    with pytest.raises(ValueError, match="danger_weight"):
+        _tiny(danger_weight=-1.0)
