@@ -17,11 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from policy.teacher import PrivilegedTeacher, TeacherConfig
-from robot.platform import AccelerationLimits
 from safety.rules import COLLISION_GAP_M
-
-SUBSTEPS = 5
-"""Integration steps per 0.1 s of rollout (the sim's physics tracks the command every 0.02 s)."""
 
 
 @dataclass(frozen=True)
@@ -45,43 +41,16 @@ class DangerGauge:
 
     def __init__(self, obstacle_radius_m: float, walls: np.ndarray, config: DangerConfig | None = None) -> None:
         self.config = config or DangerConfig()
-        planner = TeacherConfig(horizon_s=self.config.horizon_s, uncertainty_mps=self.config.uncertainty_mps)
-        self._planner = _AccelerationLimitedPlanner(obstacle_radius_m, walls, planner)
+        planner = TeacherConfig(horizon_s=self.config.horizon_s, uncertainty_mps=self.config.uncertainty_mps,
+                                acceleration_limited=True)
+        self._planner = PrivilegedTeacher(obstacle_radius_m, walls, planner)
 
     def escape_gap(self, state: dict[str, np.ndarray]) -> float:
         """The largest, over the planner's commands, of how far (m) its rollout stays outside the collision gap
         of everything (negative: every command collides)."""
-        self._planner.twist = np.asarray(state["robot_twist"], float)
         return float(self._planner.candidate_gaps(state).max()) - COLLISION_GAP_M
 
     def danger(self, state: dict[str, np.ndarray]) -> float:
         margin = self.config.margin_m
         return float(np.clip((margin - self.escape_gap(state)) / margin, 0.0, 1.0))
 
-
-class _AccelerationLimitedPlanner(PrivilegedTeacher):
-    """The teacher's planner whose rollouts start from the present twist (`twist`, set before each query) and
-    reach each command at the base's acceleration limits, as `sim.world` tracks a command."""
-
-    twist = np.zeros(3)
-    limits = AccelerationLimits()
-
-    def _rollout(self, pose: np.ndarray) -> np.ndarray:
-        h = self.config.dt_s / SUBSTEPS
-        goal_v, goal_w = self.candidates[:, 0], self.candidates[:, 1]
-        v = np.full(len(self.candidates), float(self.twist[0]))
-        w = np.full(len(self.candidates), float(self.twist[2]))
-        x = np.full(len(self.candidates), float(pose[0]))
-        y = np.full(len(self.candidates), float(pose[1]))
-        yaw = np.full(len(self.candidates), float(pose[2]))
-        dv, dw = self.limits.linear_mps2 * h, self.limits.angular_radps2 * h
-        path = np.empty((len(self.candidates), len(self.times), 2))
-        for step in range(len(self.times) * SUBSTEPS):
-            v += np.clip(goal_v - v, -dv, dv)
-            w += np.clip(goal_w - w, -dw, dw)
-            x += v * np.cos(yaw) * h
-            y += v * np.sin(yaw) * h
-            yaw += w * h
-            if (step + 1) % SUBSTEPS == 0:
-                path[:, (step + 1) // SUBSTEPS - 1] = np.stack((x, y), -1)
-        return path

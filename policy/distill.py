@@ -213,7 +213,8 @@ LARGE_ARENA_M = 6.0
 def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
                 memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
                 belief_spread_mps: float | None = None, large_arena_gap_m: float | None = None,
-                occlusion: bool = False, belief_coast_s: float = 0.0, look_weight: float = 0.0) -> PrivilegedTeacher:
+                occlusion: bool = False, belief_coast_s: float = 0.0, look_weight: float = 0.0,
+                acceleration_limited: bool = False) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
     `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
@@ -224,7 +225,8 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
     view where they were last seen (`TeacherConfig.belief_spread_mps`); `large_arena_gap_m`, when given,
     replaces `safety_gap_m` in arenas larger than `LARGE_ARENA_M`; `occlusion` lets a limited teacher see
     only what is in the camera's line of sight (`TeacherConfig.occlusion`), and `belief_coast_s` carries a
-    believed obstacle on by its last-seen velocity (`TeacherConfig.belief_coast_s`).
+    believed obstacle on by its last-seen velocity (`TeacherConfig.belief_coast_s`); `acceleration_limited`
+    rolls the commands out from the present twist at the base's limits (`TeacherConfig.acceleration_limited`).
     """
     obstacles = env.scenario.obstacles
     large = max(env.scenario.arena_x_m, env.scenario.arena_y_m) > LARGE_ARENA_M
@@ -239,6 +241,8 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
         config = replace(config, fov_deg=env.camera.hfov_deg, use_velocity=fast, turn_consistency_weight=0.2,
                          belief_spread_mps=belief_spread_mps, occlusion=occlusion, belief_coast_s=belief_coast_s,
                          look_weight=look_weight)
+    if acceleration_limited:
+        config = replace(config, acceleration_limited=True)
     if safety_gap_m is not None:
         config = replace(config, safety_gap_m=safety_gap_m)
     if memory_s is not None:

@@ -12,7 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot.platform import CAMERA_FORWARD_M, CONTROL_PERIOD_S, FOOTPRINT_RADIUS_M, V_MAX_MPS, W_MAX_RADPS
+from robot.platform import (
+    CAMERA_FORWARD_M,
+    CONTROL_PERIOD_S,
+    FOOTPRINT_RADIUS_M,
+    V_MAX_MPS,
+    W_MAX_RADPS,
+    AccelerationLimits,
+)
 from sim.collision_geometry import obstacles_in_view
 from sim.layout import TARGET_BASE_RADIUS_M
 
@@ -85,9 +92,16 @@ class TeacherConfig:
     """Staleness counts up to this (older is as unknown as never seen)."""
     look_bins: int = 24
     """World-frame bearings (about the robot) whose staleness is kept."""
+    acceleration_limited: bool = False
+    """Roll each command out from the robot's present twist, reaching it at the base's acceleration limits
+    (as `sim.world` tracks a command), instead of as an exact arc from the first instant. The arcs let a robot
+    at full speed a stride from a walker read as able to stop."""
 
 
 SEARCH_MODES = ("spin", "waypoint", "spin_then_waypoint")
+ROLLOUT_SUBSTEPS = 5
+"""Integration steps per `dt_s` of an acceleration-limited rollout (the sim tracks a command every 0.02 s)."""
+ACCELERATION = AccelerationLimits()
 
 
 class PrivilegedTeacher:
@@ -184,8 +198,11 @@ class PrivilegedTeacher:
         return (np.where(out_of_view[:, None], coasted, xy),
                 np.where(out_of_view[:, None], 0.0, vel), spread * age_s)
 
-    def _rollout(self, pose: np.ndarray) -> np.ndarray:
-        """(K, T, 2) robot positions for every candidate under constant (v, w) (exact unicycle arcs)."""
+    def _rollout(self, pose: np.ndarray, twist: np.ndarray | None = None) -> np.ndarray:
+        """(K, T, 2) robot positions for every candidate under constant (v, w) (exact unicycle arcs), or with
+        `acceleration_limited`, reached from `twist` ((v, lateral, w), the body frame)."""
+        if self.config.acceleration_limited:
+            return self._limited_rollout(pose, np.zeros(3) if twist is None else twist)
         x, y, yaw = pose
         v = self.candidates[:, 0:1]
         w = self.candidates[:, 1:2]
@@ -196,6 +213,24 @@ class PrivilegedTeacher:
         dx = np.where(straight, v * t * np.cos(yaw), v / w_safe * (np.sin(heading) - np.sin(yaw)))
         dy = np.where(straight, v * t * np.sin(yaw), -v / w_safe * (np.cos(heading) - np.cos(yaw)))
         return np.stack([x + dx, y + dy], -1)
+
+    def _limited_rollout(self, pose: np.ndarray, twist: np.ndarray) -> np.ndarray:
+        """The rollout integrated every `dt_s / ROLLOUT_SUBSTEPS` with the command's change clipped per step."""
+        k, h = len(self.candidates), self.config.dt_s / ROLLOUT_SUBSTEPS
+        goal_v, goal_w = self.candidates[:, 0], self.candidates[:, 1]
+        v, w = np.full(k, float(twist[0])), np.full(k, float(twist[-1]))
+        x, y, yaw = (np.full(k, float(value)) for value in pose)
+        dv, dw = ACCELERATION.linear_mps2 * h, ACCELERATION.angular_radps2 * h
+        path = np.empty((k, len(self.times), 2))
+        for step in range(1, len(self.times) * ROLLOUT_SUBSTEPS + 1):
+            v += np.clip(goal_v - v, -dv, dv)
+            w += np.clip(goal_w - w, -dw, dw)
+            x += v * np.cos(yaw) * h
+            y += v * np.sin(yaw) * h
+            yaw += w * h
+            if step % ROLLOUT_SUBSTEPS == 0:
+                path[:, step // ROLLOUT_SUBSTEPS - 1, 0], path[:, step // ROLLOUT_SUBSTEPS - 1, 1] = x, y
+        return path
 
     def act(self, state: dict[str, np.ndarray]) -> np.ndarray:
         return self.act_with_regret(state)[0]
@@ -228,7 +263,7 @@ class PrivilegedTeacher:
         spinning = searching and self._search_spins(state)
         if searching and not spinning:
             target = np.asarray(state["search_waypoint_xy"], float)
-        path = self._rollout(pose)  # (K, T, 2)
+        path = self._rollout(pose, state.get("robot_twist"))  # (K, T, 2)
         gap = np.full(path.shape[:2], np.inf)
         usable = self.visible_obstacles(state)
         if usable.any():

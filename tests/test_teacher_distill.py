@@ -258,7 +258,7 @@ def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval
     assert controller.teacher.config == teacher_for(env, True, True, 0.2, 2.0).config
     plain = {"fov_aware": False, "full_for_crossing": False, "safety_gap_m": None, "memory_s": None,
              "search": False, "search_spin_s": None, "belief_spread_mps": None, "occlusion": False,
-             "belief_coast_s": 0.0, "look_weight": 0.0}
+             "belief_coast_s": 0.0, "look_weight": 0.0, "acceleration_limited": False}
     assert make_controller("teacher").settings == plain
     assert make_controller("teacher-fov:search").settings == {**plain, "fov_aware": True, "search": True}
     assert make_controller("teacher-fov:search=auto,spin=3").settings == {
@@ -266,9 +266,11 @@ def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval
     assert make_controller("teacher-fov:belief=0.2").settings == {**plain, "fov_aware": True, "belief_spread_mps": 0.2}
     assert make_controller("teacher-fov:occlusion=1").settings == {**plain, "fov_aware": True, "occlusion": True}
     assert teacher_for(env, True, occlusion=True).config.occlusion
+    assert make_controller("teacher:accel=1").settings == {**plain, "acceleration_limited": True}
+    assert teacher_for(env, acceleration_limited=True).config.acceleration_limited
     assert teacher_for(env, True, belief_spread_mps=0.2).config.belief_spread_mps == 0.2
     for bad in ("teacher-fov:gap=0", "teacher-fov:memory=x", "teacher:speed=1", "teacher-fov:search=wander",
-                "teacher-fov:belief=-1", "teacher-fov:occlusion=2"):
+                "teacher-fov:belief=-1", "teacher-fov:occlusion=2", "teacher:accel=2"):
         with pytest.raises(ValueError, match="teacher option"):
             parse_teacher_spec(bad)
     with pytest.raises(ValueError, match="teacher_gap_m"):
@@ -350,6 +352,33 @@ def test_a_wider_gap_keeps_the_teacher_further_from_a_standing_obstacle() -> Non
             gaps.append(np.linalg.norm(pose[:2] - scene["obstacle_xy"][0]) - RADIUS - 0.105)
         closest[gap] = min(gaps)
     assert closest[0.3] > closest[0.12] and closest[0.3] >= 0.3 - 0.02
+
+
+def test_an_acceleration_limited_rollout_brakes_from_the_present_speed_as_the_base_does() -> None:
+    from sim.env import CrowdNavEnv
+
+    limited = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(acceleration_limited=True))
+    exact = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig())
+    stop = int(np.flatnonzero((limited.candidates == (0.0, 0.0)).all(axis=1))[0])
+    moving = np.array([0.55, 0.0, 0.0])
+    # The arcs stop at once; the base at 1.5 m/s^2 needs 0.37 s and about 0.10 m.
+    assert np.allclose(exact._rollout(np.zeros(3), moving)[stop], 0.0)
+    braking = limited._rollout(np.zeros(3), moving)[stop]
+    assert 0.09 < braking[-1, 0] < 0.11 and np.all(np.diff(braking[:, 0]) >= 0) and np.allclose(braking[:, 1], 0.0)
+    # Already at a command, the rollout is its arc (to the integration's step).
+    full_left = int(np.flatnonzero((limited.candidates == (0.55, 1.5)).all(axis=1))[0])
+    np.testing.assert_allclose(limited._rollout(np.zeros(3), np.array([0.55, 0.0, 1.5]))[full_left],
+                               exact._rollout(np.zeros(3))[full_left], atol=0.01)
+    # And the sim's base brakes the same way: full speed, then the stop command.
+    env = CrowdNavEnv(scenario="static4")
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step(np.array([0.55, 0.0], np.float32))
+    start = env.world.robot_pose.copy()
+    path = limited._rollout(start, env.world.robot_twist)[stop]
+    for t in range(4):
+        env.step(np.array([0.0, 0.0], np.float32))
+        np.testing.assert_allclose(env.world.robot_pose[:2], path[t], atol=0.01)
 
 
 @pytest.mark.parametrize("argv, message", [
