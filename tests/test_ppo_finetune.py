@@ -147,7 +147,8 @@ def test_a_regression_student_or_a_bad_setting_is_refused_by_name(tmp_path) -> N
 
 def test_the_cli_names_a_missing_policy_and_an_unknown_scenario(tmp_path) -> None:
     for args, expected in ((["--init-from", str(tmp_path / "none.pt")], "no such file"),
-                           (["--slots", "dynamic8,nowhere"], "nowhere")):
+                           (["--slots", "dynamic8,nowhere"], "nowhere"),
+                           (["--danger-weight", "-1"], "danger_weight")):
         proc = subprocess.run([sys.executable, "-m", "robot.cli", "finetune", "--run-dir", str(tmp_path / "r"), *args],
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and expected in proc.stderr, proc.stderr
