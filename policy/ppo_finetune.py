@@ -84,8 +84,8 @@ class PpoConfig:
     heavier against the seconds of a detour: the students crash where their teacher does not, and all but
     never time out, so the trade the step penalty sets is one a fine-tune may move."""
     danger_weight: float = 0.0
-    """Penalty per step at full danger (`policy.danger`: no command keeps any gap over the next second, by
-    the true state), in sim/reward.py's units; 0: off. A privileged shaping term for the near misses, which
+    """Penalty per step at full danger (`policy.danger`: by the true state, every command the base can reach
+    comes within the collision gap in the next second), in sim/reward.py's units; 0: off. A privileged shaping term for the near misses, which
     come earlier and several times as often as the crashes."""
     reward_scale: float = 0.1
     max_grad_norm: float = 0.5
@@ -266,7 +266,6 @@ class RolloutWorker:
             out["last_value"] = self.critic(features, torch.as_tensor(state)).numpy()
         out["obs"] = _stack(out["obs"])  # (T, n, ...)
         return out
-
 
     def _gauge(self, env) -> DangerGauge | None:
         if not self.config.danger_weight:

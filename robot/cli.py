@@ -455,7 +455,7 @@ def finetune(
     temperature: Annotated[float, typer.Option(help="The student acts by sampling softmax(scores / T) while it learns.")] = 0.5,
     reward: Annotated[str, typer.Option(help="paper (the env's reward, sim/reward.py) or progress (its step, progress and terminal terms only).")] = "paper",
     collision_reward: Annotated[float | None, typer.Option(help="Terminal reward of a collision in place of sim/reward.py's -30 (lower: crashes weigh more against the time a detour takes).")] = None,
-    danger_weight: Annotated[float, typer.Option(help="Privileged shaping: penalty per step at full danger (policy/danger.py: no command keeps any gap over the next second, by the true state); 0: off.")] = 0.0,
+    danger_weight: Annotated[float, typer.Option(help="Privileged shaping: penalty per step at full danger (policy/danger.py: by the true state, every command the base can reach comes within the collision gap in the next second); 0: off.")] = 0.0,
     num_threads: Annotated[int, typer.Option(help="torch threads of the updates.")] = 2,
     workers: Annotated[int, typer.Option(help="Processes that step the env slots (1: this one).")] = 2,
     eval_every: Annotated[int, typer.Option(help="Judge (and keep iterN_policy.pt) every N iterations; 0: never.")] = 10,
