@@ -51,6 +51,10 @@ class DangerGauge:
         return float(self._planner.candidate_gaps(state).max()) - COLLISION_GAP_M
 
     def danger(self, state: dict[str, np.ndarray]) -> float:
-        margin = self.config.margin_m
-        return float(np.clip((margin - self.escape_gap(state)) / margin, 0.0, 1.0))
+        return float(danger_of(self.escape_gap(state), self.config.margin_m))
+
+
+def danger_of(escape_gap_m: float | np.ndarray, margin_m: float) -> float | np.ndarray:
+    """Escape gap(s) (m, `DangerGauge.escape_gap`) to danger in [0, 1]: 0 at `margin_m` or more, 1 at 0 or less."""
+    return np.clip((margin_m - np.asarray(escape_gap_m)) / margin_m, 0.0, 1.0)
 

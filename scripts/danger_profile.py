@@ -45,8 +45,10 @@ def profile(policy: str, scenario: str, episodes: int, seed: int) -> list[dict]:
 
 
 def summary(rows: list[dict], margin_m: float) -> dict:
+    from policy.danger import danger_of
+
     def danger(row: dict) -> np.ndarray:
-        return np.clip((margin_m - np.asarray(row["escape_gap_m"])) / margin_m, 0.0, 1.0)
+        return danger_of(row["escape_gap_m"], margin_m)
 
     wins = [row for row in rows if row["outcome"] == "success"]
     crashes = [row for row in rows if row["outcome"].startswith("collision")]

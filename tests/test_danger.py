@@ -43,6 +43,11 @@ def test_danger_is_linear_in_the_escape_gap_below_the_margin() -> None:
     gap = gauge.escape_gap(boxed)
     assert gap < 0.1  # walled in on every side
     assert gauge.danger(boxed) == pytest.approx(float(np.clip((0.1 - gap) / 0.1, 0.0, 1.0)))
+    # Closing the ring by 2 cm takes 2 cm off the escape and adds 0.2 to the danger, still short of 1.
+    tighter = {**boxed, "obstacle_xy": boxed["obstacle_xy"] * (0.38 / 0.4)}
+    assert 0.0 < gauge.danger(boxed) < gauge.danger(tighter) < 1.0
+    assert gauge.escape_gap(tighter) == pytest.approx(gap - 0.02, abs=1e-6)
+    assert gauge.danger(tighter) - gauge.danger(boxed) == pytest.approx(0.2, abs=1e-6)
 
 
 def test_a_drive_into_a_walker_ends_in_full_danger_because_the_base_cannot_stop_at_once() -> None:
