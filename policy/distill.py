@@ -78,6 +78,10 @@ class DistillConfig:
     teacher_belief_mps: float | None = None
     """The FOV-aware teacher plans obstacles out of view where they were last seen, with a berth growing at
     this rate (`TeacherConfig.belief_spread_mps`); None: at their true places."""
+    teacher_velocity_decay_s: float | None = None
+    """The teacher plans Brownian obstacles moving on at their velocity fading with this time constant, a
+    FOV-aware teacher's too (`TeacherConfig.velocity_decay_s`); None: the planner's defaults (kept by the full
+    teacher, standing for the FOV-aware one)."""
     teacher_search: bool = False
     """The teacher searches for a target the robot has not found yet (`TeacherConfig.search_until_found`)."""
     teacher_search_mode: str = "spin"
@@ -194,7 +198,8 @@ class DistillConfig:
         if self.grid_actions and self.regret_weight:
             raise ValueError("regret_weight interpolates a continuous command's regret; a grid actor (grid_actions) "
                              "picks a command: use one or the other")
-        for name in ("teacher_gap_m", "teacher_gap_large_m", "teacher_memory_s", "teacher_belief_mps"):
+        for name in ("teacher_gap_m", "teacher_gap_large_m", "teacher_memory_s", "teacher_belief_mps",
+                     "teacher_velocity_decay_s"):
             value = getattr(self, name)
             if value is not None and not value > 0.0:
                 raise ValueError(f"{name} must be > 0, got {value}")
@@ -214,7 +219,7 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
                 memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
                 belief_spread_mps: float | None = None, large_arena_gap_m: float | None = None,
                 occlusion: bool = False, belief_coast_s: float = 0.0, look_weight: float = 0.0,
-                acceleration_limited: bool = False) -> PrivilegedTeacher:
+                acceleration_limited: bool = False, velocity_decay_s: float | None = None) -> PrivilegedTeacher:
     """Planner settings per scenario: fast pedestrians need a longer look-ahead.
 
     `fov_aware` limits the planner to obstacles the camera has seen lately (see `TeacherConfig.fov_deg`);
@@ -226,7 +231,9 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
     replaces `safety_gap_m` in arenas larger than `LARGE_ARENA_M`; `occlusion` lets a limited teacher see
     only what is in the camera's line of sight (`TeacherConfig.occlusion`), and `belief_coast_s` carries a
     believed obstacle on by its last-seen velocity (`TeacherConfig.belief_coast_s`); `acceleration_limited`
-    rolls the commands out from the present twist at the base's limits (`TeacherConfig.acceleration_limited`).
+    rolls the commands out from the present twist at the base's limits (`TeacherConfig.acceleration_limited`);
+    `velocity_decay_s` plans Brownian obstacles moving on at their velocity fading with that time constant, a
+    limited teacher's too (`TeacherConfig.velocity_decay_s`; crossing obstacles and walkers keep their course).
     """
     obstacles = env.scenario.obstacles
     large = max(env.scenario.arena_x_m, env.scenario.arena_y_m) > LARGE_ARENA_M
@@ -243,6 +250,8 @@ def teacher_for(env, fov_aware: bool = False, full_for_crossing: bool = False, s
                          look_weight=look_weight)
     if acceleration_limited:
         config = replace(config, acceleration_limited=True)
+    if velocity_decay_s is not None and obstacles.motion == "brownian":  # crossing ones and walkers keep course
+        config = replace(config, use_velocity=True, velocity_decay_s=velocity_decay_s)
     if safety_gap_m is not None:
         config = replace(config, safety_gap_m=safety_gap_m)
     if memory_s is not None:
@@ -520,7 +529,8 @@ class Distiller:
                                            config.teacher_gap_m, config.teacher_memory_s,
                                            config.teacher_search and config.teacher_search_mode,
                                            belief_spread_mps=config.teacher_belief_mps,
-                                           large_arena_gap_m=config.teacher_gap_large_m)
+                                           large_arena_gap_m=config.teacher_gap_large_m,
+                                           velocity_decay_s=config.teacher_velocity_decay_s)
                          for name, env in self.envs.items()}
         first = next(iter(self.envs.values()))
         grown: set[str] = set()

@@ -67,13 +67,15 @@ class TeacherController:
     def __init__(self, fov_aware: bool = False, full_for_crossing: bool = False, safety_gap_m: float | None = None,
                  memory_s: float | None = None, search: bool | str = False, search_spin_s: float | None = None,
                  belief_spread_mps: float | None = None, occlusion: bool = False, belief_coast_s: float = 0.0,
-                 look_weight: float = 0.0, acceleration_limited: bool = False) -> None:
+                 look_weight: float = 0.0, acceleration_limited: bool = False,
+                 velocity_decay_s: float | None = None) -> None:
         self.env = None
         self.teacher = None
         self.settings = {"fov_aware": fov_aware, "full_for_crossing": full_for_crossing, "safety_gap_m": safety_gap_m,
                          "memory_s": memory_s, "search": search, "search_spin_s": search_spin_s,
                          "belief_spread_mps": belief_spread_mps, "occlusion": occlusion, "belief_coast_s": belief_coast_s,
-                         "look_weight": look_weight, "acceleration_limited": acceleration_limited}
+                         "look_weight": look_weight, "acceleration_limited": acceleration_limited,
+                         "velocity_decay_s": velocity_decay_s}
         """`policy.distill.teacher_for`'s keyword arguments."""
         self.name = "teacher-fov" if fov_aware else "teacher"
 
@@ -92,18 +94,20 @@ class TeacherController:
 
 
 TEACHER_OPTIONS = {"gap": "safety_gap_m", "memory": "memory_s", "spin": "search_spin_s", "belief": "belief_spread_mps",
-                   "coast": "belief_coast_s", "look": "look_weight"}
+                   "coast": "belief_coast_s", "look": "look_weight", "decay": "velocity_decay_s"}
 
 
 def parse_teacher_spec(spec: str) -> TeacherController:
     """'teacher' or 'teacher-fov', optionally with
-    ':gap=M,memory=S,crossing=full,search[=MODE],spin=S,belief=V,coast=S,occlusion=1,look=W,accel=1' (`sanav distill`'s
-    --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search with --teacher-search-mode,
-    --teacher-belief). For evaluation only: spin=S, how long spin_then_waypoint turns first; occlusion=1, a
-    teacher-fov that sees only what is in the camera's line of sight; coast=S, a believing teacher's obstacles
+    ':gap=M,memory=S,crossing=full,search[=MODE],spin=S,belief=V,coast=S,occlusion=1,look=W,accel=1,decay=S'
+    (`sanav distill`'s --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search with
+    --teacher-search-mode, --teacher-belief, --teacher-velocity-decay). For evaluation only: spin=S, how long
+    spin_then_waypoint turns first; occlusion=1, a teacher-fov that sees only what is in the camera's line of sight; coast=S, a believing teacher's obstacles
     out of view carried on by their last-seen velocity for up to S seconds; look=W, a teacher-fov that glances
     where it has not looked lately (`TeacherConfig.look_weight`); accel=1, rollouts reached from the present
-    twist at the base's acceleration limits (`TeacherConfig.acceleration_limited`)."""
+    twist at the base's acceleration limits (`TeacherConfig.acceleration_limited`); decay=S, Brownian obstacles
+    planned moving on at their velocity fading with time constant S (`TeacherConfig.velocity_decay_s`), a
+    teacher-fov's too."""
     kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {"fov_aware": kind == "teacher-fov"}
     for item in filter(None, options.split(",")):
@@ -126,7 +130,8 @@ def parse_teacher_spec(spec: str) -> TeacherController:
             number = float("nan")
         if key not in TEACHER_OPTIONS or not number > 0.0:
             raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0), crossing=full, "
-                             f"search[={'|'.join((*SEARCH_MODES, 'auto'))}], spin=S, belief=V, coast=S, look=W (> 0), occlusion=1 "
+                             f"search[={'|'.join((*SEARCH_MODES, 'auto'))}], spin=S, belief=V, coast=S, look=W, decay=S (> 0), "
+                             "occlusion=1 "
                              "or accel=1")
         kwargs[TEACHER_OPTIONS[key]] = number
     return TeacherController(**kwargs)

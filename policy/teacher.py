@@ -68,6 +68,11 @@ class TeacherConfig:
     use_velocity: bool = True
     """False: plan as if obstacles stood still (the berth still grows with look-ahead), as a student that sees
     one depth frame must."""
+    velocity_decay_s: float | None = None
+    """With `use_velocity`: predict each obstacle carried on by a velocity that fades with this time constant
+    (displacement v * tau * (1 - exp(-t / tau))) instead of kept for the whole look-ahead. A Brownian
+    cylinder's velocity forgets itself within about half a second: planned as kept, it walls off 0.6 m of
+    the way it will not go; planned as standing, the planner steers into the way it is going. None: kept."""
     search_until_found: bool = False
     """Until the robot's detector has found the target (`state["target_found"]`), search as the student must
     (`search_mode`), still keeping clear of everything, instead of heading for the target it knows. Most
@@ -269,7 +274,7 @@ class PrivilegedTeacher:
         if usable.any():
             xy, vel, berth = self.believed_obstacles(state, usable)
             vel = vel * float(cfg.use_velocity)
-            future = xy[None, :, :] + self.times[:, None, None] * vel[None, :, :]
+            future = xy[None, :, :] + self._carried_s()[:, None, None] * vel[None, :, :]
             d = np.linalg.norm(path[:, :, None, :] - future[None], axis=-1) - berth  # (K, T, N)
             # Their velocities wander (Brownian): the further ahead, the wider the berth.
             gap = d.min(axis=2) - self.obstacle_radius - FOOTPRINT_RADIUS_M - cfg.uncertainty_mps * self.times[None, :]
@@ -306,6 +311,11 @@ class PrivilegedTeacher:
             w_now = float(state["robot_twist"][-1])  # (v, lateral, w)
             score = score - cfg.turn_consistency_weight * np.abs(self.candidates[:, 1] - w_now) / (2 * W_MAX_RADPS)
         return score, min_gap
+
+    def _carried_s(self) -> np.ndarray:
+        """Per look-ahead time, how many seconds of its present velocity an obstacle is predicted to cover."""
+        tau = self.config.velocity_decay_s
+        return self.times if tau is None else tau * (1.0 - np.exp(-self.times / tau))
 
     def _bin_centres(self) -> np.ndarray:
         return (np.arange(self.config.look_bins) + 0.5) * (2 * np.pi / self.config.look_bins) - np.pi

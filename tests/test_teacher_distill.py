@@ -258,7 +258,7 @@ def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval
     assert controller.teacher.config == teacher_for(env, True, True, 0.2, 2.0).config
     plain = {"fov_aware": False, "full_for_crossing": False, "safety_gap_m": None, "memory_s": None,
              "search": False, "search_spin_s": None, "belief_spread_mps": None, "occlusion": False,
-             "belief_coast_s": 0.0, "look_weight": 0.0, "acceleration_limited": False}
+             "belief_coast_s": 0.0, "look_weight": 0.0, "acceleration_limited": False, "velocity_decay_s": None}
     assert make_controller("teacher").settings == plain
     assert make_controller("teacher-fov:search").settings == {**plain, "fov_aware": True, "search": True}
     assert make_controller("teacher-fov:search=auto,spin=3").settings == {
@@ -269,8 +269,11 @@ def test_teacher_gap_and_memory_replace_the_planner_defaults_in_distill_and_eval
     assert make_controller("teacher:accel=1").settings == {**plain, "acceleration_limited": True}
     assert teacher_for(env, acceleration_limited=True).config.acceleration_limited
     assert teacher_for(env, True, belief_spread_mps=0.2).config.belief_spread_mps == 0.2
+    assert make_controller("teacher-fov:decay=0.5").settings == {**plain, "fov_aware": True, "velocity_decay_s": 0.5}
+    fading = teacher_for(env, True, velocity_decay_s=0.5).config  # the limited teacher plans velocities again
+    assert (fading.use_velocity, fading.velocity_decay_s, default.use_velocity) == (True, 0.5, False)
     for bad in ("teacher-fov:gap=0", "teacher-fov:memory=x", "teacher:speed=1", "teacher-fov:search=wander",
-                "teacher-fov:belief=-1", "teacher-fov:occlusion=2", "teacher:accel=2"):
+                "teacher-fov:belief=-1", "teacher-fov:occlusion=2", "teacher:accel=2", "teacher:decay=0"):
         with pytest.raises(ValueError, match="teacher option"):
             parse_teacher_spec(bad)
     with pytest.raises(ValueError, match="teacher_gap_m"):
@@ -319,6 +322,21 @@ def test_a_coasting_belief_carries_an_obstacle_out_of_view_on_by_its_last_seen_v
     from policy.evaluation import make_controller
 
     assert make_controller("teacher-fov:belief=0.2,coast=0.5").settings["belief_coast_s"] == 0.5
+
+
+def test_a_fading_velocity_carries_an_obstacle_at_most_tau_seconds_of_its_speed_so_it_walls_off_less() -> None:
+    tau = 0.3
+    kept = PrivilegedTeacher(0.05, FAR_WALL)
+    fading = PrivilegedTeacher(0.05, FAR_WALL, TeacherConfig(velocity_decay_s=tau))
+    np.testing.assert_allclose(fading._carried_s(), tau * (1 - np.exp(-fading.times / tau)))
+    assert fading._carried_s()[-1] < tau < kept._carried_s()[-1] == pytest.approx(TeacherConfig().horizon_s)
+    # A cylinder 0.7 m left of the way ahead, walking towards it at 0.4 m/s: kept, it crosses the straight
+    # full-speed rollout within the horizon; fading, it moves about 0.12 m and the way stays open.
+    beside = state([[1.0, 0.7]], [[0.0, -0.4]])
+    straight = int(np.flatnonzero((kept.candidates[:, 0] == kept.candidates[:, 0].max())
+                                  & (np.abs(kept.candidates[:, 1]) < 1e-9))[0])
+    gap_kept, gap_fading = kept.candidate_gaps(beside)[straight], fading.candidate_gaps(beside)[straight]
+    assert gap_kept < 0.0 < TeacherConfig().safety_gap_m < gap_fading
 
 
 def test_a_looking_teacher_glances_where_it_has_not_looked_lately_and_forgets_what_it_just_saw() -> None:
@@ -384,6 +402,7 @@ def test_an_acceleration_limited_rollout_brakes_from_the_present_speed_as_the_ba
 @pytest.mark.parametrize("argv, message", [
     (["distill", "--teacher-gap", "0"], "teacher_gap_m"),
     (["distill", "--teacher-belief", "0"], "teacher_belief_mps"),
+    (["distill", "--teacher-velocity-decay", "0"], "teacher_velocity_decay_s"),
     (["distill", "--ego-memory", "--ego-steps", "21"], "ego_steps must be in 1..20"),
     (["distill", "--ego-recency"], "they need ego_sectors"),
     (["distill", "--ego-carve"], "they need ego_sectors"),
