@@ -8,7 +8,7 @@ every second since it was seen. It still reads the true target (and the pose, on
 the world frame), and it leaves the target's own base out of the points, so it measures what one fixed
 reading of the memory (each point an obstacle standing where it was seen) makes of the obstacles: an
 evaluation planner, never deployable. It was meant as a ceiling of what the memory allows; it is not one,
-since in crossing8 the shipped student gets twice its success rate out of the same frames (README).
+since in crossing8 the shipped student gets twice its success rate out of the same frames (docs/experiments.md).
 
 With `track=1` each point is first carried forward by the velocity the profile tracker gives its blob
 (`policy.obstacle_tracker`), to where it should be now, as the second map of `sanav distill
