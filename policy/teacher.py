@@ -54,7 +54,9 @@ class TeacherConfig:
     belief_coast_s: float = 0.0
     """With `belief_spread_mps`: an obstacle out of view is planned where its last-seen velocity carries it from
     where it was last seen, for at most this many seconds (then it stands): what a tracker of the camera's
-    frames could know. 0: standing where last seen."""
+    frames could know. 0: standing where last seen. With `velocity_decay_s` it is not used: the last-seen
+    velocity fades from the sighting on, so the obstacle is carried on by it and planned moving at what is
+    left of it."""
     view_range_m: float = 8.0
     occlusion: bool = False
     """With `fov_deg`: an obstacle counts as seen only where part of it is in the camera's line of sight, not
@@ -198,6 +200,12 @@ class PrivilegedTeacher:
         # visible_obstacles has advanced the clock one tick past the sighting it just recorded.
         age_s = np.round(self._clock_s - CONTROL_PERIOD_S - self._last_seen_s[usable], 6)
         out_of_view = age_s > 0.0
+        tau = self.config.velocity_decay_s
+        if tau is not None:  # carried on since the sighting by its velocity fading, and fading on from here
+            coasted = self._seen_xy[usable] + self._seen_vel[usable] * (tau * (1.0 - np.exp(-age_s / tau)))[:, None]
+            remaining = self._seen_vel[usable] * np.exp(-age_s / tau)[:, None]
+            return (np.where(out_of_view[:, None], coasted, xy),
+                    np.where(out_of_view[:, None], remaining, vel), spread * age_s)
         coast_s = np.minimum(age_s, self.config.belief_coast_s)[:, None]
         coasted = self._seen_xy[usable] + self._seen_vel[usable] * coast_s
         return (np.where(out_of_view[:, None], coasted, xy),

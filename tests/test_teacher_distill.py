@@ -339,6 +339,20 @@ def test_a_fading_velocity_carries_an_obstacle_at_most_tau_seconds_of_its_speed_
     assert gap_kept < 0.0 < TeacherConfig().safety_gap_m < gap_fading
 
 
+def test_with_a_fading_velocity_a_belief_carries_an_obstacle_out_of_view_on_by_what_is_left_of_it() -> None:
+    tau = 0.5
+    fading = PrivilegedTeacher(RADIUS, FAR_WALL, TeacherConfig(fov_deg=69.4, belief_spread_mps=0.2,
+                                                               belief_coast_s=0.3, velocity_decay_s=tau))
+    fading.visible_obstacles(state([[1.0, 0.0]], [[0.0, 0.5]]))  # seen walking left at 0.5 m/s
+    gone = state([[1.0, 2.0]], [[0.0, -0.3]])  # out of view: its true place and velocity stay unknown
+    for tick in range(1, 12):
+        usable = fading.visible_obstacles(gone)
+        xy, vel, _berth = fading.believed_obstacles(gone, usable)
+        age = tick * CONTROL_PERIOD_S  # the coast cap (0.3 s) does not apply: the fade ends the coasting
+        np.testing.assert_allclose(xy, [[1.0, 0.5 * tau * (1 - np.exp(-age / tau))]], atol=1e-9)
+        np.testing.assert_allclose(vel, [[0.0, 0.5 * np.exp(-age / tau)]], atol=1e-9)
+
+
 def test_a_looking_teacher_glances_where_it_has_not_looked_lately_and_forgets_what_it_just_saw() -> None:
     from policy.evaluation import make_controller
 
