@@ -3,8 +3,9 @@
 The privileged teacher scores its 78 commands by rolling each one out for 1.6 s and measuring the gap it
 keeps to every obstacle, the berth growing 0.15 m a second of look-ahead; near the crowd its pick is mostly
 decided by which commands break the safety gap. The grid student is asked to learn that from a depth image
-and its histories, and its collisions (docs/experiments.md, "A teacher with a wider safety gap") are mostly with an
-obstacle just outside the view that it saw shortly before: it imitates the teacher's gap test only roughly.
+and its histories, and its collisions (docs/experiments.md, "A teacher with a wider safety gap") are mostly
+with an obstacle just outside the view that it saw shortly before: it imitates the teacher's gap test only
+roughly.
 
 This computes the same test on the robot's own memory, with no weights: the depth-profile points of every
 third of the last frames, carried into the present frame by dead reckoning

@@ -102,12 +102,12 @@ def parse_teacher_spec(spec: str) -> TeacherController:
     ':gap=M,memory=S,crossing=full,search[=MODE],spin=S,belief=V,coast=S,occlusion=1,look=W,accel=1,decay=S'
     (`sanav distill`'s --teacher-gap, --teacher-memory, --full-teacher-for-crossing, --teacher-search with
     --teacher-search-mode, --teacher-belief, --teacher-velocity-decay). For evaluation only: spin=S, how long
-    spin_then_waypoint turns first; occlusion=1, a teacher-fov that sees only what is in the camera's line of sight; coast=S, a believing teacher's obstacles
-    out of view carried on by their last-seen velocity for up to S seconds; look=W, a teacher-fov that glances
-    where it has not looked lately (`TeacherConfig.look_weight`); accel=1, rollouts reached from the present
-    twist at the base's acceleration limits (`TeacherConfig.acceleration_limited`); decay=S, Brownian obstacles
-    planned moving on at their velocity fading with time constant S (`TeacherConfig.velocity_decay_s`), a
-    teacher-fov's too."""
+    spin_then_waypoint turns first; occlusion=1, a teacher-fov that sees only what is in the camera's line of
+    sight; coast=S, a believing teacher's obstacles out of view carried on by their last-seen velocity for up
+    to S seconds; look=W, a teacher-fov that glances where it has not looked lately
+    (`TeacherConfig.look_weight`); accel=1, rollouts reached from the present twist at the base's acceleration
+    limits (`TeacherConfig.acceleration_limited`); decay=S, Brownian obstacles planned moving on at their
+    velocity fading with time constant S (`TeacherConfig.velocity_decay_s`), a teacher-fov's too."""
     kind, _, options = spec.partition(":")
     kwargs: dict[str, Any] = {"fov_aware": kind == "teacher-fov"}
     for item in filter(None, options.split(",")):
@@ -131,8 +131,7 @@ def parse_teacher_spec(spec: str) -> TeacherController:
         if key not in TEACHER_OPTIONS or not number > 0.0:
             raise ValueError(f"teacher option {item!r}: expected gap=M, memory=S (both > 0), crossing=full, "
                              f"search[={'|'.join((*SEARCH_MODES, 'auto'))}], spin=S, belief=V, coast=S, look=W, decay=S (> 0), "
-                             "occlusion=1 "
-                             "or accel=1")
+                             "occlusion=1 or accel=1")
         kwargs[TEACHER_OPTIONS[key]] = number
     return TeacherController(**kwargs)
 
