@@ -125,6 +125,7 @@ class PrivilegedTeacher:
         w = np.linspace(-W_MAX_RADPS, W_MAX_RADPS, cfg.w_samples)
         self.candidates = np.stack(np.meshgrid(v, w, indexing="ij"), -1).reshape(-1, 2)
         self.times = np.arange(1, round(cfg.horizon_s / cfg.dt_s) + 1) * cfg.dt_s
+        self._carried = self.times if cfg.velocity_decay_s is None else faded_seconds(self.times, cfg.velocity_decay_s)
         self.reset()
 
     def reset(self) -> None:
@@ -201,15 +202,14 @@ class PrivilegedTeacher:
         age_s = np.round(self._clock_s - CONTROL_PERIOD_S - self._last_seen_s[usable], 6)
         out_of_view = age_s > 0.0
         tau = self.config.velocity_decay_s
-        if tau is not None:  # carried on since the sighting by its velocity fading, and fading on from here
-            coasted = self._seen_xy[usable] + self._seen_vel[usable] * (tau * (1.0 - np.exp(-age_s / tau)))[:, None]
-            remaining = self._seen_vel[usable] * np.exp(-age_s / tau)[:, None]
-            return (np.where(out_of_view[:, None], coasted, xy),
-                    np.where(out_of_view[:, None], remaining, vel), spread * age_s)
-        coast_s = np.minimum(age_s, self.config.belief_coast_s)[:, None]
-        coasted = self._seen_xy[usable] + self._seen_vel[usable] * coast_s
+        seen_vel = self._seen_vel[usable]
+        if tau is None:  # carried on at its last-seen velocity for up to belief_coast_s, then standing
+            carried, moving = np.minimum(age_s, self.config.belief_coast_s), np.zeros_like(seen_vel)
+        else:  # carried on by its velocity fading since the sighting, and planned moving at what is left
+            carried, moving = faded_seconds(age_s, tau), seen_vel * np.exp(-age_s / tau)[:, None]
+        coasted = self._seen_xy[usable] + seen_vel * carried[:, None]
         return (np.where(out_of_view[:, None], coasted, xy),
-                np.where(out_of_view[:, None], 0.0, vel), spread * age_s)
+                np.where(out_of_view[:, None], moving, vel), spread * age_s)
 
     def _rollout(self, pose: np.ndarray, twist: np.ndarray | None = None) -> np.ndarray:
         """(K, T, 2) robot positions for every candidate under constant (v, w) (exact unicycle arcs), or with
@@ -322,8 +322,7 @@ class PrivilegedTeacher:
 
     def _carried_s(self) -> np.ndarray:
         """Per look-ahead time, how many seconds of its present velocity an obstacle is predicted to cover."""
-        tau = self.config.velocity_decay_s
-        return self.times if tau is None else tau * (1.0 - np.exp(-self.times / tau))
+        return self._carried
 
     def _bin_centres(self) -> np.ndarray:
         return (np.arange(self.config.look_bins) + 0.5) * (2 * np.pi / self.config.look_bins) - np.pi
@@ -355,6 +354,12 @@ class PrivilegedTeacher:
         if cfg.search_mode == "spin_then_waypoint" and float(state["search_s"]) < spin_s:
             return True
         return bool(np.linalg.norm(state["search_waypoint_xy"] - state["robot_pose"][:2]) < cfg.search_reach_m)
+
+
+def faded_seconds(t_s: np.ndarray, tau_s: float) -> np.ndarray:
+    """Seconds' worth of its velocity an obstacle covers in `t_s` when that velocity fades with time constant
+    `tau_s`: tau (1 - exp(-t / tau)), t for t << tau, tau at most (`TeacherConfig.velocity_decay_s`)."""
+    return tau_s * (1.0 - np.exp(-np.asarray(t_s, float) / tau_s))
 
 
 REJECT_REGRET = 0.5
